@@ -1,0 +1,168 @@
+"""Contextual memory compressor: folds frames that leave the working window into M episodic-memory tokens.
+
+Each *push* of a frame embedding o_tau does, for every batch row selected by ``mask``:
+1. append f_tau = (o_tau + PE(tau)).detach() to the observation cache (FIFO, S entries);
+2. run the N blocks: block n self-attends over [its summary cache, current queries], cross-attends over the
+   observation cache, then an FFN (pre-LN residuals); the first block's queries are learned;
+3. append each block's output ("output" mode, a true recurrence) or input ("input" mode, the reference
+   code's finite receptive field of N*S pushes) to that block's summary cache (FIFO, S entries, detached);
+4. the episodic memory is an output projection of the last block's output.
+
+All cached tensors are detached: history reaches the present only through cached embeddings, never
+through back-propagation in time. Rows that are not pushed keep their caches and memory unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionSinusoidalPosEmb
+from torch import Tensor, nn
+
+
+@dataclass(frozen=True)
+class CompressorState:
+    """Per-row compressor caches. Cache slots are ordered oldest -> newest; invalid slots are masked."""
+
+    obs_cache: Tensor  # (B, S, D) time-stamped frame embeddings
+    obs_valid: Tensor  # (B, S) bool
+    summaries: Tensor  # (N, B, S, M, D) per-block summary caches
+    summary_valid: Tensor  # (B, S) bool; all blocks are pushed together, so one mask serves them all
+    memory: Tensor  # (B, M, D) episodic memory after the latest push
+
+
+def fifo_append(cache: Tensor, valid: Tensor, entry: Tensor, mask: Tensor, slot_dim: int = 1) -> tuple[Tensor, Tensor]:
+    """Append ``entry`` as the newest slot of ``cache`` for rows in ``mask``, evicting the oldest slot.
+
+    cache: (..., B, S, ...) with the slot axis at ``slot_dim``; valid: (B, S); entry: cache without the slot
+    axis; mask: (B,) bool. Returns the new (cache, valid); rows outside ``mask`` are unchanged.
+    """
+    shifted = torch.cat([cache.narrow(slot_dim, 1, cache.shape[slot_dim] - 1), entry.unsqueeze(slot_dim)], slot_dim)
+    row_dim = slot_dim - 1
+    row_mask = mask.view((1,) * row_dim + (-1,) + (1,) * (cache.dim() - row_dim - 1))
+    new_valid = torch.cat([valid[:, 1:], torch.ones_like(valid[:, :1])], dim=1)
+    return torch.where(row_mask, shifted, cache), torch.where(mask[:, None], new_valid, valid)
+
+
+class CompressorBlock(nn.Module):
+    """Pre-LN block: self-attention over (summary cache + queries), cross-attention over frames, FFN."""
+
+    def __init__(self, dim: int, heads: int, dropout: float):
+        super().__init__()
+        self.self_norm = nn.LayerNorm(dim)
+        self.self_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+        self.cross_norm = nn.LayerNorm(dim)
+        self.cross_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+        self.ffn_norm = nn.LayerNorm(dim)
+        self.ffn = nn.Sequential(
+            nn.Linear(dim, 4 * dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(4 * dim, dim), nn.Dropout(dropout)
+        )
+
+    def forward(
+        self, queries: Tensor, summaries: Tensor, summary_valid: Tensor, frames: Tensor, frames_valid: Tensor
+    ) -> Tensor:
+        """queries (B, M, D); summaries (B, S, M, D); summary_valid (B, S); frames (B, S, D) already
+        projected; frames_valid (B, S). Returns the block output (B, M, D)."""
+        batch, slots, n_tokens, dim = summaries.shape
+        keys = torch.cat([summaries.reshape(batch, slots * n_tokens, dim), queries], dim=1)  # (B, S*M + M, D)
+        keys_valid = torch.cat(
+            [summary_valid.repeat_interleave(n_tokens, dim=1), summary_valid.new_ones(batch, n_tokens)], dim=1
+        )
+        keys = self.self_norm(keys)
+        x = queries + self.self_attn(keys[:, -n_tokens:], keys, keys, key_padding_mask=~keys_valid, need_weights=False)[0]
+
+        # A row whose observation cache is still empty gets no cross-attention update. One slot is unmasked
+        # for it so that softmax stays finite (an all-masked row would give NaN forward *and* backward).
+        has_frames = frames_valid.any(dim=1)  # (B,)
+        safe_valid = frames_valid.clone()
+        safe_valid[:, -1] |= ~has_frames
+        cross = self.cross_attn(self.cross_norm(x), frames, frames, key_padding_mask=~safe_valid, need_weights=False)[0]
+        x = x + cross * has_frames[:, None, None].to(cross.dtype)
+        return x + self.ffn(self.ffn_norm(x))
+
+
+class ContextualMemoryCompressor(nn.Module):
+    def __init__(
+        self,
+        dim: int,
+        n_layers: int,
+        n_tokens: int,
+        cache_size: int,
+        heads: int,
+        dropout: float,
+        cache_mode: str = "output",
+    ):
+        super().__init__()
+        if cache_mode not in ("output", "input"):
+            raise ValueError(f"cache_mode must be 'output' or 'input', got {cache_mode!r}.")
+        self.dim, self.n_tokens, self.cache_size, self.cache_mode = dim, n_tokens, cache_size, cache_mode
+        self.queries = nn.Parameter(torch.randn(n_tokens, dim) * dim**-0.5)
+        self.time_embedding = DiffusionSinusoidalPosEmb(dim)
+        self.frame_proj = nn.Linear(dim, dim)
+        self.frame_norm = nn.LayerNorm(dim)
+        self.blocks = nn.ModuleList([CompressorBlock(dim, heads, dropout) for _ in range(n_layers)])
+        self.out_norm = nn.LayerNorm(dim)
+        self.out_proj = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, dim))
+
+    # --- state handling -------------------------------------------------------------------------------
+    def empty_state(self, batch_size: int) -> CompressorState:
+        """Caches with no entry; the memory is the compressor's output over empty caches (a learned constant)."""
+        ref = self.queries
+        obs_cache = ref.new_zeros(batch_size, self.cache_size, self.dim)
+        obs_valid = torch.zeros(batch_size, self.cache_size, dtype=torch.bool, device=ref.device)
+        summaries = ref.new_zeros(len(self.blocks), batch_size, self.cache_size, self.n_tokens, self.dim)
+        summary_valid = obs_valid.clone()
+        _, memory = self._compress(obs_cache, obs_valid, summaries, summary_valid)
+        return CompressorState(obs_cache, obs_valid, summaries, summary_valid, memory)
+
+    def stamp(self, frames: Tensor, timesteps: Tensor) -> Tensor:
+        """f_tau = o_tau + PE(tau), with a float sinusoidal PE (an integer-dtype PE collapses to 2 live dims)."""
+        return frames + self.time_embedding(timesteps.float()).to(frames.dtype)
+
+    def push(self, state: CompressorState, frames: Tensor, timesteps: Tensor, mask: Tensor) -> CompressorState:
+        """Push one frame per row. frames (B, D) working-memory embeddings leaving the window; timesteps (B,)
+        their episode frame index; mask (B,) bool selects the rows that push."""
+        obs_cache, obs_valid = fifo_append(state.obs_cache, state.obs_valid, self.stamp(frames, timesteps).detach(), mask)
+        cached, memory = self._compress(obs_cache, obs_valid, state.summaries, state.summary_valid)
+        summaries, summary_valid = fifo_append(state.summaries, state.summary_valid, cached.detach(), mask, slot_dim=2)
+        memory = torch.where(mask[:, None, None], memory, state.memory)
+        return CompressorState(obs_cache, obs_valid, summaries, summary_valid, memory)
+
+    def forward(self, frames: Tensor, timesteps: Tensor, valid: Tensor) -> Tensor:
+        """Episodic memory after pushing a sequence of frames (training path).
+
+        frames (B, K, D), timesteps (B, K), valid (B, K) right-aligned (a row's pushes occupy its last slots).
+        Only the last pass keeps a gradient: earlier passes just fill the (detached) caches.
+        Returns (B, M, D).
+        """
+        batch, n_frames = valid.shape
+        if n_frames == 0:
+            return self.empty_state(batch).memory
+        if bool((valid[:, :-1] & ~valid[:, 1:]).any()):
+            raise ValueError("Memory frames must be right-aligned: a valid slot cannot precede an invalid one.")
+        with torch.no_grad():
+            state = self.empty_state(batch)
+            for k in range(n_frames - 1):
+                state = self.push(state, frames[:, k], timesteps[:, k], valid[:, k])
+        last = valid[:, -1]
+        obs_cache, obs_valid = fifo_append(state.obs_cache, state.obs_valid, self.stamp(frames[:, -1], timesteps[:, -1]).detach(), last)
+        # Rows with no push at all have empty caches here, so this pass yields their empty-memory output too.
+        _, memory = self._compress(obs_cache, obs_valid, state.summaries, state.summary_valid)
+        return memory
+
+    # --- one pass through the blocks ---------------------------------------------------------------------
+    def _compress(
+        self, obs_cache: Tensor, obs_valid: Tensor, summaries: Tensor, summary_valid: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """Returns (entries to cache per block (N, B, M, D), memory (B, M, D))."""
+        batch = obs_cache.shape[0]
+        frames = self.frame_norm(self.frame_proj(obs_cache))  # (B, S, D)
+        x = self.queries.unsqueeze(0).expand(batch, -1, -1)  # (B, M, D)
+        cached = []
+        for block, block_summaries in zip(self.blocks, summaries, strict=True):
+            out = block(x, block_summaries, summary_valid, frames, obs_valid)
+            cached.append(out if self.cache_mode == "output" else x)
+            x = out
+        return torch.stack(cached), self.out_proj(self.out_norm(x))
+

@@ -1,0 +1,92 @@
+"""Chi-style causal transformer noise predictor with memory condition tokens.
+
+Condition tokens are ``[diffusion step, episodic memory x M, working memory x L]`` (M = 0 without episodic
+memory). Action tokens a_{t-L+1} .. a_{t+H-1} attend causally to each other and, through cross-attention,
+to the step and memory tokens always and to working-memory frame j only if it is not newer than the action.
+"""
+
+from __future__ import annotations
+
+import torch
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionSinusoidalPosEmb
+from torch import Tensor, nn
+
+
+def condition_visibility_mask(n_action_tokens: int, n_memory_tokens: int, n_obs_tokens: int) -> Tensor:
+    """(T_a, 1 + M + L) bool, True where an action token may NOT attend (nn.Transformer convention).
+
+    Action token i and working-memory token j sit at time offsets i - (L - 1) and j - (L - 1).
+    """
+    action_time = torch.arange(n_action_tokens)[:, None]
+    obs_time = torch.arange(n_obs_tokens)[None, :]
+    obs_hidden = obs_time > action_time  # (T_a, L)
+    always_visible = torch.zeros(n_action_tokens, 1 + n_memory_tokens, dtype=torch.bool)
+    return torch.cat([always_visible, obs_hidden], dim=1)
+
+
+class CausalTransformerDenoiser(nn.Module):
+    def __init__(
+        self,
+        action_dim: int,
+        n_action_tokens: int,
+        n_obs_tokens: int,
+        n_memory_tokens: int,
+        dim: int,
+        n_layers: int,
+        heads: int,
+        dropout: float,
+        attn_dropout: float,
+    ):
+        super().__init__()
+        self.n_memory_tokens = n_memory_tokens
+        self.action_in = nn.Linear(action_dim, dim)
+        self.action_pos = nn.Parameter(torch.zeros(1, n_action_tokens, dim))
+        self.step_embedding = DiffusionSinusoidalPosEmb(dim)
+        self.memory_in = nn.Linear(dim, dim) if n_memory_tokens > 0 else None
+        self.obs_in = nn.Linear(dim, dim)
+        self.cond_pos = nn.Parameter(torch.zeros(1, 1 + n_memory_tokens + n_obs_tokens, dim))
+        self.cond_mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim))
+        self.embed_dropout = nn.Dropout(dropout)
+        layer = nn.TransformerDecoderLayer(
+            dim, heads, 4 * dim, attn_dropout, activation="gelu", batch_first=True, norm_first=True
+        )
+        self.decoder = nn.TransformerDecoder(layer, n_layers)
+        self.out_norm = nn.LayerNorm(dim)
+        self.action_out = nn.Linear(dim, action_dim)
+        self.register_buffer(
+            "causal_mask", torch.triu(torch.ones(n_action_tokens, n_action_tokens, dtype=torch.bool), 1), persistent=False
+        )
+        self.register_buffer(
+            "cond_mask", condition_visibility_mask(n_action_tokens, n_memory_tokens, n_obs_tokens), persistent=False
+        )
+        self.apply(_init_weights)
+        nn.init.normal_(self.action_pos, std=0.02)
+        nn.init.normal_(self.cond_pos, std=0.02)
+
+    def encode_condition(self, working: Tensor, episodic: Tensor | None) -> Tensor:
+        """Step-independent condition tokens, computed once per decision.
+
+        working (B, L, D); episodic (B, M, D) or None without episodic memory. Returns (B, M + L, D).
+        """
+        tokens = [self.obs_in(working)]
+        if self.memory_in is not None:
+            if episodic is None:
+                raise ValueError("This denoiser was built with episodic memory; pass the memory tokens.")
+            tokens.insert(0, self.memory_in(episodic))
+        return torch.cat(tokens, dim=1)
+
+    def forward(self, noisy_actions: Tensor, steps: Tensor, condition: Tensor) -> Tensor:
+        """noisy_actions (B, T_a, A); steps (B,) diffusion steps; condition (B, M + L, D). Returns (B, T_a, A)."""
+        step_token = self.step_embedding(steps.float()).unsqueeze(1).to(condition.dtype)  # (B, 1, D)
+        cond = torch.cat([step_token, condition], dim=1) + self.cond_pos
+        cond = self.cond_mlp(self.embed_dropout(cond))
+        x = self.embed_dropout(self.action_in(noisy_actions) + self.action_pos)
+        x = self.decoder(x, cond, tgt_mask=self.causal_mask, memory_mask=self.cond_mask)
+        return self.action_out(self.out_norm(x))
+
+
+def _init_weights(module: nn.Module) -> None:
+    if isinstance(module, nn.Linear):
+        nn.init.normal_(module.weight, std=0.02)
+        if module.bias is not None:
+            nn.init.zeros_(module.bias)

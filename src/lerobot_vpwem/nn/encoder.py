@@ -1,0 +1,42 @@
+"""Per-frame observation encoder: every camera and the low-dimensional state fused into one D-vector."""
+
+from __future__ import annotations
+
+import torch
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionRgbEncoder
+from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
+from torch import Tensor, nn
+
+
+class ObservationEncoder(nn.Module):
+    """One ResNet + spatial-softmax encoder per camera (LeRobot's ``DiffusionRgbEncoder``: GroupNorm, random
+    crop in training, centre crop in eval), an MLP on the concatenated state vectors, and a fusion MLP.
+
+    State-only datasets simply have no camera branch.
+    """
+
+    def __init__(self, config):
+        super().__init__()
+        dim = config.dim_model
+        self.image_keys = sorted(config.image_features)
+        self.low_dim_keys = [
+            key for key, ft in ((OBS_STATE, config.robot_state_feature), (OBS_ENV_STATE, config.env_state_feature)) if ft
+        ]
+        self.cameras = nn.ModuleList([DiffusionRgbEncoder(config) for _ in self.image_keys])
+        low_dim = sum(config.input_features[key].shape[0] for key in self.low_dim_keys)
+        self.low_dim_mlp = (
+            nn.Sequential(nn.Linear(low_dim, dim), nn.Mish(), nn.Linear(dim, dim)) if self.low_dim_keys else None
+        )
+        fused = sum(cam.feature_dim for cam in self.cameras) + (dim if self.low_dim_keys else 0)
+        self.fuse = nn.Sequential(nn.Linear(fused, dim), nn.Mish(), nn.Linear(dim, dim))
+
+    @property
+    def input_keys(self) -> list[str]:
+        return [*self.image_keys, *self.low_dim_keys]
+
+    def forward(self, observation: dict[str, Tensor]) -> Tensor:
+        """observation: key -> (N, ...) for one frame per row (images (N, C, H, W), states (N, d)). Returns (N, D)."""
+        features = [camera(observation[key]) for key, camera in zip(self.image_keys, self.cameras, strict=True)]
+        if self.low_dim_mlp is not None:
+            features.append(self.low_dim_mlp(torch.cat([observation[key] for key in self.low_dim_keys], dim=-1)))
+        return self.fuse(torch.cat(features, dim=-1))

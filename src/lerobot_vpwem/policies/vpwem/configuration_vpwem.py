@@ -1,0 +1,222 @@
+"""Configuration of DP-VPWEM: a transformer diffusion policy with working and episodic memory.
+
+Defaults follow Table I of Lei et al. (RA-L 2026) for "DP-VPWEM" unless a comment says otherwise.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
+
+SUMMARY_CACHE_MODES = ("output", "input")
+MEMORY_FRAME_CHOICES = ("random", "first")
+NOISE_SCHEDULERS = ("DDPM", "DDIM")
+
+
+@PreTrainedConfig.register_subclass("vpwem")
+@dataclass
+class VpwemConfig(PreTrainedConfig):
+    """DP-VPWEM hyperparameters.
+
+    Time structure of one decision at env step t (L = ``n_obs_steps``):
+    - working memory: embeddings of frames t-L+1 .. t (first-frame padding at the episode start);
+    - episodic memory: ``n_memory_tokens`` embeddings summarising the frames that have left the window
+      (<= t-L), one frame per segment of ``subsample_ratio`` frames counted from the episode start;
+    - the denoiser predicts ``L - 1`` past actions plus ``chunk_size`` future ones; the first
+      ``n_action_steps`` future actions are executed.
+    """
+
+    # --- Time structure -------------------------------------------------------------------------
+    n_obs_steps: int = 2  # L: working-memory window
+    chunk_size: int = 8  # H: future actions predicted per decision
+    n_action_steps: int = 8  # actions executed per decision (<= chunk_size)
+    # Longest history (in frames, current frame included) a training sample carries. Frames older than
+    # this are cut, so set it to the longest episode to train on whole-episode histories.
+    max_history_frames: int = 128
+
+    # --- Observation encoder ---------------------------------------------------------------------
+    dim_model: int = 256  # D: one embedding per frame, shared by all modules
+    # Field names mirror LeRobot's DiffusionConfig so its `DiffusionRgbEncoder` is reused as is.
+    vision_backbone: str = "resnet18"
+    pretrained_backbone_weights: str | None = None
+    use_group_norm: bool = True
+    spatial_softmax_num_keypoints: int = 32
+    resize_shape: tuple[int, int] | None = None
+    crop_ratio: float = 0.9  # crop_shape = ratio * image size unless crop_shape is given
+    crop_shape: tuple[int, int] | None = None
+    crop_is_random: bool = True
+
+    # --- Contextual memory compressor -------------------------------------------------------------
+    use_episodic_memory: bool = True  # False: the plain transformer DP with the same denoiser
+    compressor_layers: int = 2  # N
+    n_memory_tokens: int = 2  # M
+    cache_size: int = 8  # S: FIFO size of the observation cache and of every summary cache
+    compressor_heads: int = 8
+    compressor_dropout: float = 0.1
+    # "output": each block caches its output (a true recurrence: a frame can influence the memory forever).
+    # "input": each block caches its input queries, as the reference code does (receptive field N*S pushes).
+    summary_cache_mode: str = "output"
+    subsample_ratio: int = 5  # one memory frame per segment of this many frames (paper: 5 MIKASA / 20 others)
+    # Which frame of a segment is pushed in training: "random" (the paper's robustness trick) or "first"
+    # (exactly what inference pushes). Inference always pushes the segment's first frame.
+    memory_frame_choice: str = "random"
+    memory_dropout: float = 0.3  # whole-set zeroing of the episodic memory per training sample
+
+    # --- Denoiser (Chi-style causal transformer decoder) ------------------------------------------
+    denoiser_layers: int = 8
+    denoiser_heads: int = 4
+    denoiser_dropout: float = 0.1
+    denoiser_attn_dropout: float = 0.3
+
+    # --- Diffusion --------------------------------------------------------------------------------
+    noise_scheduler_type: str = "DDPM"
+    num_train_timesteps: int = 50
+    num_inference_steps: int | None = None  # None: as many as training steps (DDIM can use fewer)
+    beta_schedule: str = "squaredcos_cap_v2"
+    beta_start: float = 0.0001
+    beta_end: float = 0.02
+    prediction_type: str = "epsilon"
+    clip_sample: bool = True
+    clip_sample_range: float = 1.0
+    do_mask_loss_for_padding: bool = True  # ignore action tokens past the episode end
+
+    # --- EMA --------------------------------------------------------------------------------------
+    use_ema: bool = True
+    ema_decay: float = 0.999
+    # Decay warm-up min(ema_decay, (1 + n) / (10 + n)) so short runs are not dominated by the random init.
+    ema_warmup: bool = True
+
+    # --- Optimiser presets ------------------------------------------------------------------------
+    optimizer_lr: float = 1e-4
+    optimizer_betas: tuple[float, float] = (0.9, 0.999)
+    optimizer_eps: float = 1e-8
+    optimizer_weight_decay: float = 1e-2
+    optimizer_grad_clip_norm: float = 10.0
+    scheduler_name: str = "cosine"
+    scheduler_warmup_steps: int = 500
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.MEAN_STD,
+            "STATE": NormalizationMode.MIN_MAX,
+            "ENV": NormalizationMode.MIN_MAX,
+            "ACTION": NormalizationMode.MIN_MAX,
+        }
+    )
+
+    # LeRobot's base default is True, which makes every local run fail without --policy.repo_id.
+    push_to_hub: bool = False
+
+    def __post_init__(self):
+        super().__post_init__()
+        _require(self.n_obs_steps >= 1, f"`n_obs_steps` must be >= 1, got {self.n_obs_steps}.")
+        _require(
+            1 <= self.n_action_steps <= self.chunk_size,
+            f"`n_action_steps` ({self.n_action_steps}) must be in [1, chunk_size={self.chunk_size}].",
+        )
+        _require(
+            self.max_history_frames >= self.n_obs_steps,
+            f"`max_history_frames` ({self.max_history_frames}) must be >= n_obs_steps ({self.n_obs_steps}).",
+        )
+        _require(self.subsample_ratio >= 1, f"`subsample_ratio` must be >= 1, got {self.subsample_ratio}.")
+        _require(self.cache_size >= 1, f"`cache_size` must be >= 1, got {self.cache_size}.")
+        _require(self.compressor_layers >= 1, "`compressor_layers` must be >= 1.")
+        _require(self.n_memory_tokens >= 1, "`n_memory_tokens` must be >= 1.")
+        _choice("summary_cache_mode", self.summary_cache_mode, SUMMARY_CACHE_MODES)
+        _choice("memory_frame_choice", self.memory_frame_choice, MEMORY_FRAME_CHOICES)
+        _choice("noise_scheduler_type", self.noise_scheduler_type, NOISE_SCHEDULERS)
+        _choice("prediction_type", self.prediction_type, ("epsilon", "sample"))
+        _require(0.0 <= self.memory_dropout < 1.0, f"`memory_dropout` must be in [0, 1), got {self.memory_dropout}.")
+        _require(0.0 <= self.ema_decay < 1.0, f"`ema_decay` must be in [0, 1), got {self.ema_decay}.")
+        for name, heads in (("compressor_heads", self.compressor_heads), ("denoiser_heads", self.denoiser_heads)):
+            _require(
+                self.dim_model % heads == 0, f"`dim_model` ({self.dim_model}) must be divisible by `{name}` ({heads})."
+            )
+        _require(
+            self.vision_backbone.startswith("resnet"),
+            f"`vision_backbone` must be a torchvision ResNet, got {self.vision_backbone!r}.",
+        )
+        _require(0.0 < self.crop_ratio <= 1.0, f"`crop_ratio` must be in (0, 1], got {self.crop_ratio}.")
+
+    # --- Derived sizes ----------------------------------------------------------------------------
+    @property
+    def n_action_tokens(self) -> int:
+        """Past actions a_{t-L+1}..a_{t-1} plus the predicted chunk a_t..a_{t+H-1}."""
+        return self.n_obs_steps - 1 + self.chunk_size
+
+    @property
+    def max_memory_frames(self) -> int:
+        """Upper bound on the frames one training sample pushes into the compressor.
+
+        The out-of-window part of the history spans ``max_history_frames - n_obs_steps`` frames, which
+        touch at most ``ceil(span / ratio) + 1`` segments when the history is cut mid-segment.
+        """
+        span = self.max_history_frames - self.n_obs_steps
+        return math.ceil(span / self.subsample_ratio) + 1 if self.use_episodic_memory else 0
+
+    # --- LeRobot contract -------------------------------------------------------------------------
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        # The whole (capped) history: the policy subsamples memory frames per sample, and the frames it
+        # needs depend on where the sample sits in its episode. The memory-off baseline only needs L frames.
+        first = -(self.max_history_frames - 1) if self.use_episodic_memory else 1 - self.n_obs_steps
+        return list(range(first, 1))
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(1 - self.n_obs_steps, 1 - self.n_obs_steps + self.n_action_tokens))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> DiffuserSchedulerConfig:
+        return DiffuserSchedulerConfig(name=self.scheduler_name, num_warmup_steps=self.scheduler_warmup_steps)
+
+    def validate_features(self) -> None:
+        if self.action_feature is None:
+            raise ValueError("VPWEM needs an `action` output feature; the dataset has none.")
+        low_dim = [ft for ft in (self.robot_state_feature, self.env_state_feature) if ft is not None]
+        if not low_dim and not self.image_features:
+            raise ValueError(
+                "VPWEM needs at least one input among `observation.state`, `observation.environment_state` "
+                "and `observation.image(s).*`; the dataset's input features are "
+                f"{sorted(self.input_features)}."
+            )
+        for key, ft in self.input_features.items():
+            if ft.type is FeatureType.VISUAL and len(ft.shape) != 3:
+                raise ValueError(f"Image feature `{key}` must be (C, H, W), got shape {ft.shape}.")
+        if self.image_features:
+            shapes = {key: tuple(ft.shape) for key, ft in self.image_features.items()}
+            if len(set(shapes.values())) > 1:
+                raise ValueError(
+                    f"All cameras must share one shape (resize them in the dataset or set `resize_shape`): {shapes}."
+                )
+            channels, height, width = next(iter(shapes.values()))
+            if self.resize_shape is not None:
+                height, width = self.resize_shape
+            if self.crop_shape is None and self.crop_ratio < 1.0:
+                self.crop_shape = (int(height * self.crop_ratio), int(width * self.crop_ratio))
+            if self.crop_shape is not None and (self.crop_shape[0] > height or self.crop_shape[1] > width):
+                raise ValueError(f"`crop_shape` {self.crop_shape} does not fit the {height}x{width} images.")
+
+
+def _require(condition: bool, message: str) -> None:
+    if not condition:
+        raise ValueError(message)
+
+
+def _choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
+    _require(value in allowed, f"`{name}` must be one of {allowed}, got {value!r}.")

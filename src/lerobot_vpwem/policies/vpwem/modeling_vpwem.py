@@ -1,0 +1,283 @@
+"""DP-VPWEM policy: diffusion action chunks conditioned on working memory and a compressed episodic memory.
+
+Training (``forward``) sees one dense, capped history per sample (see ``configuration_vpwem``), picks the
+memory frames the compressor would have been pushed by then (``history.select_memory_frames``), and runs
+the recurrence with gradient only through its last pass. Inference (``select_action``) keeps the same caches
+per batch row and pushes the same frames at the same episode indices, one frame at a time.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from diffusers.schedulers.scheduling_ddim import DDIMScheduler
+from diffusers.schedulers.scheduling_ddpm import DDPMScheduler
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION
+from torch import Tensor, nn
+
+from lerobot_vpwem.nn.compressor import CompressorState, ContextualMemoryCompressor
+from lerobot_vpwem.nn.denoiser import CausalTransformerDenoiser
+from lerobot_vpwem.nn.ema import ExponentialMovingAverage
+from lerobot_vpwem.nn.encoder import ObservationEncoder
+from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig
+from lerobot_vpwem.policies.vpwem.history import select_memory_frames
+from lerobot_vpwem.policies.vpwem.validation import (
+    check_dataset_meta,
+    check_frame_batch,
+    check_training_batch,
+    history_padding,
+)
+
+
+class VpwemModel(nn.Module):
+    """The trainable networks (everything the EMA averages): encoder, compressor, denoiser."""
+
+    def __init__(self, config: VpwemConfig):
+        super().__init__()
+        self.encoder = ObservationEncoder(config)
+        self.compressor = (
+            ContextualMemoryCompressor(
+                dim=config.dim_model,
+                n_layers=config.compressor_layers,
+                n_tokens=config.n_memory_tokens,
+                cache_size=config.cache_size,
+                heads=config.compressor_heads,
+                dropout=config.compressor_dropout,
+                cache_mode=config.summary_cache_mode,
+            )
+            if config.use_episodic_memory
+            else None
+        )
+        self.denoiser = CausalTransformerDenoiser(
+            action_dim=config.action_feature.shape[0],
+            n_action_tokens=config.n_action_tokens,
+            n_obs_tokens=config.n_obs_steps,
+            n_memory_tokens=config.n_memory_tokens if config.use_episodic_memory else 0,
+            dim=config.dim_model,
+            n_layers=config.denoiser_layers,
+            heads=config.denoiser_heads,
+            dropout=config.denoiser_dropout,
+            attn_dropout=config.denoiser_attn_dropout,
+        )
+
+
+@dataclass(frozen=True)
+class InferenceMemory:
+    """Everything ``select_action`` remembers about the running episodes, one row per env."""
+
+    step: Tensor  # (B,) episode frame index of the newest observed frame
+    window: Tensor  # (B, L, D) working memory, oldest first
+    compressor: CompressorState | None
+
+
+def make_noise_scheduler(config: VpwemConfig) -> DDPMScheduler | DDIMScheduler:
+    scheduler_cls = DDPMScheduler if config.noise_scheduler_type == "DDPM" else DDIMScheduler
+    return scheduler_cls(
+        num_train_timesteps=config.num_train_timesteps,
+        beta_start=config.beta_start,
+        beta_end=config.beta_end,
+        beta_schedule=config.beta_schedule,
+        clip_sample=config.clip_sample,
+        clip_sample_range=config.clip_sample_range,
+        prediction_type=config.prediction_type,
+    )
+
+
+class VpwemPolicy(PreTrainedPolicy):
+    config_class = VpwemConfig
+    name = "vpwem"
+
+    def __init__(self, config: VpwemConfig, dataset_stats=None, dataset_meta=None, **kwargs):
+        super().__init__(config)
+        config.validate_features()
+        check_dataset_meta(dataset_meta)
+        self.config = config
+        self.model = VpwemModel(config)
+        self.ema = ExponentialMovingAverage(self.model, config.ema_decay, config.ema_warmup) if config.use_ema else None
+        self.noise_scheduler = make_noise_scheduler(config)
+        # Training samples locate themselves in their episode from `timestamp * fps` (LeRobot's processors
+        # keep `timestamp` but drop `frame_index`); inference counts steps itself and needs no fps.
+        self.dataset_fps = dataset_meta.fps if dataset_meta is not None else None
+        self.reset()
+
+    # --- LeRobot hooks ---------------------------------------------------------------------------------
+    def get_optim_params(self):
+        return self.model.parameters()
+
+    def update(self) -> None:
+        """Called by lerobot-train after every optimiser step."""
+        if self.ema is not None:
+            self.ema.update(self.model)
+
+    def reset(self) -> None:
+        self._memory: InferenceMemory | None = None
+        self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+
+    @property
+    def inference_model(self) -> VpwemModel:
+        """The EMA weights when EMA is on: what select_action and evaluation use."""
+        return self.ema.model if self.ema is not None else self.model
+
+    # --- training -------------------------------------------------------------------------------------
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        check_training_batch(batch, self.config, self.model.encoder.input_keys)
+        working, episodic, info = self.encode_history(batch)
+        loss = self._diffusion_loss(batch, working, self._drop_memory(episodic))  # (B, T_a, A)
+        weight = self._loss_weight(batch, loss)
+        per_sample = (loss * weight).sum(dim=(1, 2)) / weight.sum(dim=(1, 2)).clamp(min=1)
+        info["loss"] = per_sample.mean().item()
+        if reduction == "none":
+            return per_sample, info
+        return (loss * weight).sum() / weight.sum().clamp(min=1), info
+
+    def encode_history(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None, dict]:
+        """Working memory (B, L, D) and episodic memory (B, M, D) (None when off) of a training batch."""
+        config, encoder = self.config, self.model.encoder
+        history = {key: batch[key] for key in encoder.input_keys}  # key -> (B, T, ...)
+        batch_size, history_len = batch[encoder.input_keys[0]].shape[:2]
+        n_obs = config.n_obs_steps
+        working = encoder(_flatten_time({key: value[:, -n_obs:] for key, value in history.items()}))
+        working = working.view(batch_size, n_obs, -1)
+        if self.model.compressor is None:
+            return working, None, {}
+
+        is_pad = history_padding(batch)  # (B, T)
+        current = self._current_frame_index(batch, is_pad, history_len)
+        frames = select_memory_frames(
+            current, history_len, n_obs, config.subsample_ratio, config.max_memory_frames, config.memory_frame_choice
+        )
+        if bool(is_pad.gather(1, frames.positions)[frames.valid].any()):
+            raise ValueError(
+                "A memory frame fell on a padded history slot: the sample's frame index disagrees with its "
+                "`*_is_pad` flags. Check that the dataset's timestamps equal frame_index / fps."
+            )
+        with torch.no_grad():  # cached frames are detached anyway: no graph through the encoder
+            memory_frames = self._encode_memory_frames(history, frames.positions, frames.valid)
+        episodic = self.model.compressor(memory_frames, frames.timesteps, frames.valid)
+        return working, episodic, {"memory_frames": frames.valid.sum(1).float().mean().item()}
+
+    def _current_frame_index(self, batch: dict[str, Tensor], is_pad: Tensor, history_len: int) -> Tensor:
+        """(B,) episode frame index of each sample's current frame."""
+        n_pad = is_pad.sum(dim=1)
+        if "timestamp" in batch and self.dataset_fps:
+            current = torch.round(batch["timestamp"].float() * self.dataset_fps).long()
+            if not torch.equal((history_len - 1 - current).clamp(min=0), n_pad):
+                raise ValueError(
+                    "`timestamp * fps` disagrees with the history's `*_is_pad` flags; the dataset's timestamps "
+                    "must equal frame_index / fps."
+                )
+            return current
+        if bool((n_pad == 0).any()):
+            raise ValueError(
+                "Some samples' histories do not reach their episode start, so their frame index is unknown. "
+                "Build the policy with `dataset_meta` (lerobot-train does) and keep `timestamp` in the batch, "
+                "or raise `max_history_frames` above the longest episode."
+            )
+        return history_len - 1 - n_pad
+
+    def _encode_memory_frames(self, history: dict[str, Tensor], positions: Tensor, valid: Tensor) -> Tensor:
+        """Encode only the frames that are pushed. Returns (B, K, D), zeros in invalid slots."""
+        rows, slots = valid.nonzero(as_tuple=True)
+        picked = {key: value[rows, positions[rows, slots]] for key, value in history.items()}  # (n, ...)
+        out = torch.zeros(*valid.shape, self.config.dim_model, device=valid.device)
+        if rows.numel() > 0:
+            out[rows, slots] = self.model.encoder(picked).to(out.dtype)
+        return out
+
+    def _drop_memory(self, episodic: Tensor | None) -> Tensor | None:
+        """Whole-set episodic-memory dropout: a dropped sample's M memory tokens are all zero."""
+        if episodic is None or not self.training or self.config.memory_dropout == 0:
+            return episodic
+        keep = torch.rand(episodic.shape[0], device=episodic.device) >= self.config.memory_dropout
+        return episodic * keep[:, None, None].to(episodic.dtype)
+
+    def _diffusion_loss(self, batch: dict[str, Tensor], working: Tensor, episodic: Tensor | None) -> Tensor:
+        actions = batch[ACTION]  # (B, T_a, A)
+        noise = torch.randn_like(actions)
+        steps = torch.randint(0, self.config.num_train_timesteps, (actions.shape[0],), device=actions.device)
+        noisy = self.noise_scheduler.add_noise(actions, noise, steps)
+        condition = self.model.denoiser.encode_condition(working, episodic)
+        prediction = self.model.denoiser(noisy, steps, condition)
+        target = noise if self.config.prediction_type == "epsilon" else actions
+        return F.mse_loss(prediction, target, reduction="none")
+
+    def _loss_weight(self, batch: dict[str, Tensor], loss: Tensor) -> Tensor:
+        if self.config.do_mask_loss_for_padding and "action_is_pad" in batch:
+            return (~batch["action_is_pad"]).unsqueeze(-1).expand_as(loss).to(loss.dtype)
+        return torch.ones_like(loss)
+
+    # --- inference ------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """One action per env row (B, A). Every call observes one new frame; a chunk is denoised when the
+        queue of executed actions runs dry."""
+        if self._action_queue:
+            self._observe(batch)
+        else:
+            chunk = self.predict_action_chunk(batch)  # (B, n_action_steps, A)
+            self._action_queue.extend(chunk.transpose(0, 1))
+        return self._action_queue.popleft()
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """The three steps of a decision: encode the new frame and update the caches, compress, denoise.
+        Returns the next ``n_action_steps`` actions (B, n_action_steps, A)."""
+        self._observe(batch)
+        actions = self._denoise()  # (B, T_a, A)
+        first = self.config.n_obs_steps - 1
+        return actions[:, first : first + self.config.n_action_steps]
+
+    def _observe(self, batch: dict[str, Tensor]) -> None:
+        model = self.inference_model
+        frame = check_frame_batch(batch, self.config, model.encoder.input_keys)
+        embedding = model.encoder(frame)  # (B, D)
+        batch_size, n_obs = embedding.shape[0], self.config.n_obs_steps
+        memory = self._memory
+        if memory is None:  # first frame of the episodes: pad the window with it, as training pads
+            compressor = model.compressor.empty_state(batch_size) if model.compressor is not None else None
+            self._memory = InferenceMemory(
+                step=torch.zeros(batch_size, dtype=torch.long, device=embedding.device),
+                window=embedding[:, None].expand(-1, n_obs, -1).clone(),
+                compressor=compressor,
+            )
+            return
+        if memory.window.shape[0] != batch_size:
+            raise ValueError(
+                f"Batch size changed from {memory.window.shape[0]} to {batch_size} mid-episode; call policy.reset() "
+                "before starting new episodes."
+            )
+        leaving = memory.window[:, 0]  # frame (step - L); a first-frame copy while that is < 0
+        step = memory.step + 1
+        out_frame = step - n_obs  # episode index of the frame leaving the window now
+        compressor = memory.compressor
+        if compressor is not None:
+            push = (out_frame >= 0) & (out_frame % self.config.subsample_ratio == 0)
+            if bool(push.any()):
+                compressor = model.compressor.push(compressor, leaving, out_frame, push)
+        window = torch.cat([memory.window[:, 1:], embedding[:, None]], dim=1)
+        self._memory = InferenceMemory(step=step, window=window, compressor=compressor)
+
+    def _denoise(self) -> Tensor:
+        model, memory = self.inference_model, self._memory
+        episodic = memory.compressor.memory if memory.compressor is not None else None
+        condition = model.denoiser.encode_condition(memory.window, episodic)
+        batch_size = memory.window.shape[0]
+        sample = torch.randn(
+            batch_size, self.config.n_action_tokens, self.config.action_feature.shape[0],
+            device=condition.device, dtype=condition.dtype,
+        )
+        self.noise_scheduler.set_timesteps(self.config.num_inference_steps or self.config.num_train_timesteps)
+        for step in self.noise_scheduler.timesteps:
+            steps = torch.full((batch_size,), int(step), device=condition.device, dtype=torch.long)
+            prediction = model.denoiser(sample, steps, condition)
+            sample = self.noise_scheduler.step(prediction, step, sample).prev_sample
+        return sample
+
+
+def _flatten_time(observation: dict[str, Tensor]) -> dict[str, Tensor]:
+    """(B, T, ...) -> (B*T, ...) for every key."""
+    return {key: value.flatten(0, 1) for key, value in observation.items()}

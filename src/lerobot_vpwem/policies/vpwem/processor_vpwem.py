@@ -1,0 +1,24 @@
+"""Pre/post-processing pipelines for VPWEM: LeRobot's standard steps, nothing policy-specific.
+
+Rename -> add batch dim -> device -> normalise on the way in; unnormalise -> CPU on the way out. Input
+validation (missing cameras, shapes, NaNs) lives in the policy because it needs the policy's time structure.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from lerobot.processor import PolicyAction, PolicyProcessorPipeline, make_default_pre_post_processors
+
+from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig
+
+
+def make_vpwem_pre_post_processors(
+    config: VpwemConfig,
+    dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
+) -> tuple[
+    PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
+    PolicyProcessorPipeline[PolicyAction, PolicyAction],
+]:
+    return make_default_pre_post_processors(config, dataset_stats)

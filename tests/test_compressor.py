@@ -1,0 +1,144 @@
+"""Contextual memory compressor: FIFO caches, masks, detachment, recurrence vs input-cache receptive field."""
+
+import pytest
+import torch
+
+from lerobot_vpwem.nn.compressor import ContextualMemoryCompressor, fifo_append
+
+DIM, TOKENS, CACHE, LAYERS = 16, 2, 4, 2
+
+
+def make_compressor(mode="output", seed=0):
+    torch.manual_seed(seed)
+    return ContextualMemoryCompressor(DIM, LAYERS, TOKENS, CACHE, heads=2, dropout=0.0, cache_mode=mode).eval()
+
+
+def unroll(compressor, frames, timesteps=None):
+    """Push frames (B, K, D) one by one on every row; return the memory after each push."""
+    batch, n_frames, _ = frames.shape
+    timesteps = torch.arange(n_frames).expand(batch, -1) if timesteps is None else timesteps
+    state = compressor.empty_state(batch)
+    memories = []
+    for k in range(n_frames):
+        state = compressor.push(state, frames[:, k], timesteps[:, k], torch.ones(batch, dtype=torch.bool))
+        memories.append(state.memory)
+    return state, memories
+
+
+def test_fifo_append_evicts_oldest_and_respects_mask():
+    cache = torch.arange(2 * 3, dtype=torch.float).view(2, 3, 1)  # (B=2, S=3, 1)
+    valid = torch.tensor([[False, True, True], [False, False, True]])
+    entry = torch.tensor([[10.0], [20.0]])
+    new_cache, new_valid = fifo_append(cache, valid, entry, torch.tensor([True, False]))
+    assert new_cache[0, :, 0].tolist() == [1.0, 2.0, 10.0]
+    assert new_valid[0].tolist() == [True, True, True]
+    assert torch.equal(new_cache[1], cache[1]) and torch.equal(new_valid[1], valid[1])
+
+
+def test_shapes_and_cache_sizes_stay_constant():
+    compressor = make_compressor()
+    state, memories = unroll(compressor, torch.randn(3, 3 * CACHE, DIM))
+    assert state.memory.shape == (3, TOKENS, DIM)
+    assert state.obs_cache.shape == (3, CACHE, DIM)
+    assert state.summaries.shape == (LAYERS, 3, CACHE, TOKENS, DIM)
+    assert state.obs_valid.all() and state.summary_valid.all()
+    assert all(torch.isfinite(m).all() for m in memories)
+
+
+def test_empty_state_is_finite_and_masked():
+    compressor = make_compressor()
+    state = compressor.empty_state(2)
+    assert not state.obs_valid.any() and not state.summary_valid.any()
+    assert torch.isfinite(state.memory).all()
+    # An empty cache must not depend on what sits in its (invalid) slots.
+    garbage = state.obs_cache + 100.0
+    _, memory = compressor._compress(garbage, state.obs_valid, state.summaries, state.summary_valid)
+    torch.testing.assert_close(memory, state.memory)
+
+
+def test_unpushed_rows_keep_their_state():
+    compressor = make_compressor()
+    state, _ = unroll(compressor, torch.randn(2, 3, DIM))
+    new = compressor.push(state, torch.randn(2, DIM), torch.tensor([3, 3]), torch.tensor([True, False]))
+    for field in ("obs_cache", "obs_valid", "summary_valid", "memory"):
+        assert torch.equal(getattr(new, field)[1], getattr(state, field)[1]), field
+    assert torch.equal(new.summaries[:, 1], state.summaries[:, 1])
+    assert not torch.equal(new.memory[0], state.memory[0])
+
+
+def test_cached_tensors_are_detached_and_only_last_pass_has_gradient():
+    compressor = make_compressor().train()
+    frames = torch.randn(2, 5, DIM, requires_grad=True)
+    state, _ = unroll(compressor, frames)
+    assert not state.obs_cache.requires_grad and not state.summaries.requires_grad
+    valid = torch.ones(2, 5, dtype=torch.bool)
+    memory = compressor(frames, torch.arange(5).expand(2, -1), valid)
+    memory.sum().backward()
+    # Frames enter the cache detached: no gradient reaches them, but the compressor's weights learn.
+    assert frames.grad is None
+    assert compressor.queries.grad is not None and compressor.frame_proj.weight.grad is not None
+
+
+def test_sequence_forward_matches_step_by_step_pushes_with_right_aligned_padding():
+    compressor = make_compressor()
+    frames = torch.randn(2, 6, DIM)
+    valid = torch.tensor([[True] * 6, [False, False, False, True, True, True]])
+    timesteps = torch.arange(6).expand(2, -1)
+    memory = compressor(frames, timesteps, valid)
+    _, full = unroll(compressor, frames[:1])
+    _, short = unroll(compressor, frames[1:, 3:], timesteps[1:, 3:])
+    torch.testing.assert_close(memory[0], full[-1][0])
+    torch.testing.assert_close(memory[1], short[-1][0])
+    with pytest.raises(ValueError, match="right-aligned"):
+        compressor(frames, timesteps, valid.flip(1))
+
+
+def test_no_push_rows_get_the_empty_memory():
+    compressor = make_compressor()
+    valid = torch.tensor([[False, False], [True, True]])
+    memory = compressor(torch.randn(2, 2, DIM), torch.zeros(2, 2, dtype=torch.long), valid)
+    torch.testing.assert_close(memory[0], compressor.empty_state(1).memory[0])
+
+
+def test_timestep_embedding_is_float_and_distinguishes_steps():
+    compressor = make_compressor()
+    zero = torch.zeros(2, DIM)
+    stamped = compressor.stamp(zero, torch.tensor([0, 44]))
+    cosine = torch.nn.functional.cosine_similarity(stamped[0], stamped[1], dim=0)
+    assert cosine < 0.9  # an integer-dtype PE gives ~0.99999 here
+
+
+@pytest.mark.parametrize("mode,survives", [("output", True), ("input", False)])
+def test_receptive_field_recurrence_vs_input_cache(mode, survives):
+    """Perturb frame 0 and unroll 3*N*S pushes: only the output-caching recurrence still remembers it."""
+    compressor = make_compressor(mode)
+    n_pushes = 3 * LAYERS * CACHE
+    frames = torch.randn(1, n_pushes, DIM)
+    perturbed = frames.clone()
+    perturbed[:, 0] += 5.0
+    _, base = unroll(compressor, frames)
+    _, moved = unroll(compressor, perturbed)
+    difference = (base[-1] - moved[-1]).abs().max().item()
+    assert (difference > 1e-4) is survives, difference
+    # Both variants see frame 0 while it is in the caches.
+    assert (base[0] - moved[0]).abs().max() > 1e-3
+
+
+def test_input_cache_receptive_field_is_n_times_s():
+    compressor = make_compressor("input")
+    n_pushes = LAYERS * CACHE + 2
+    frames = torch.randn(1, n_pushes, DIM)
+    perturbed = frames.clone()
+    perturbed[:, 0] += 5.0
+    _, base = unroll(compressor, frames)
+    _, moved = unroll(compressor, perturbed)
+    changed = [bool((a - b).abs().max() > 1e-5) for a, b in zip(base, moved, strict=True)]
+    last_influenced = max(i for i, c in enumerate(changed) if c)
+    assert last_influenced == LAYERS * CACHE - 1  # frame 0 influences exactly N*S pushes: 0 .. N*S-1
+
+
+def test_determinism_under_seed():
+    a = make_compressor(seed=3)
+    b = make_compressor(seed=3)
+    frames = torch.randn(2, 4, DIM)
+    torch.testing.assert_close(unroll(a, frames)[1][-1], unroll(b, frames)[1][-1])

@@ -1,0 +1,69 @@
+"""Which frames a training sample pushes, and whether inference pushes the same ones."""
+
+import pytest
+import torch
+
+from lerobot_vpwem.policies.vpwem.history import select_memory_frames
+
+from helpers import STATE_DIM, history_batch, tiny_policy
+
+
+def pushed(current, history_len=30, n_obs=2, ratio=5, slots=8, choice="first", generator=None):
+    frames = select_memory_frames(torch.tensor([current]), history_len, n_obs, ratio, slots, choice, generator)
+    return frames.timesteps[0][frames.valid[0]].tolist(), frames
+
+
+def test_first_choice_pushes_segment_starts_that_left_the_window():
+    assert pushed(0)[0] == []
+    assert pushed(1)[0] == []
+    assert pushed(2)[0] == [0]  # frame 0 leaves the 2-frame window at t = 2
+    assert pushed(6)[0] == [0]
+    assert pushed(7)[0] == [0, 5]
+    assert pushed(29)[0] == [0, 5, 10, 15, 20, 25]
+
+
+def test_history_cut_drops_old_segments_and_positions_index_the_history():
+    timesteps, frames = pushed(60, history_len=30)  # fetched frames 31..60, out of window <= 58
+    assert timesteps == [35, 40, 45, 50, 55]
+    positions = frames.positions[0][frames.valid[0]]
+    assert (positions == torch.tensor(timesteps) - 60 + 29).all()
+
+
+def test_valid_slots_are_right_aligned():
+    _, frames = pushed(12)
+    valid = frames.valid[0].tolist()
+    assert valid == sorted(valid)  # False ... False True ... True
+
+
+def test_random_choice_stays_inside_its_segment_and_the_past():
+    generator = torch.Generator().manual_seed(0)
+    for current in range(2, 40):
+        timesteps, _ = pushed(current, history_len=50, choice="random", generator=generator)
+        assert [t // 5 for t in timesteps] == list(range(len(timesteps)))
+        assert all(t <= current - 2 for t in timesteps)
+    draws = {pushed(29, choice="random", generator=generator)[0][1] for _ in range(200)}
+    assert draws == {5, 6, 7, 8, 9}
+
+
+def test_too_few_slots_keep_the_newest_segments():
+    timesteps, _ = pushed(29, slots=3)
+    assert timesteps == [15, 20, 25]
+
+
+@pytest.mark.parametrize("n_obs", [1, 2, 3])
+def test_inference_memory_equals_training_memory(n_obs):
+    """Unrolling select_action's caches frame by frame gives the episodic memory that training computes
+    from the same episode's history (memory_frame_choice='first', eval mode so no dropout)."""
+    policy = tiny_policy(memory_frame_choice="first", use_ema=False, n_obs_steps=n_obs).eval()
+    length = 20
+    episode = {"observation.state": torch.randn(1, length, STATE_DIM)}
+    memories = []
+    with torch.no_grad():
+        for t in range(length):
+            policy._observe({"observation.state": episode["observation.state"][:, t]})
+            memories.append((policy._memory.compressor.memory.clone(), policy._memory.window.clone()))
+        for t in [0, 1, 4, 7, 13, 19]:
+            batch = history_batch(policy.config, episode, torch.tensor([t]))
+            working, episodic, _ = policy.encode_history(batch)
+            torch.testing.assert_close(episodic, memories[t][0], atol=1e-5, rtol=1e-4)
+            torch.testing.assert_close(working, memories[t][1], atol=1e-5, rtol=1e-4)

@@ -1,0 +1,237 @@
+"""VpwemPolicy: denoiser masks, EMA, stateful inference, save/load, determinism and input errors."""
+
+import pytest
+import torch
+
+from lerobot_vpwem.nn.denoiser import condition_visibility_mask
+from lerobot_vpwem.nn.ema import ExponentialMovingAverage
+from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy
+
+from helpers import ACTION_DIM, STATE_DIM, history_batch, tiny_config, tiny_policy
+
+
+def train_batch(policy, batch_size=4, length=30, images=False):
+    current = torch.randint(0, length, (batch_size,))
+    episodes = {"observation.state": torch.randn(batch_size, length, STATE_DIM)}
+    if images:
+        episodes["observation.images.cam"] = torch.rand(batch_size, length, 3, 24, 24)
+    return history_batch(policy.config, episodes, current)
+
+
+def frame(batch_size=2, images=False):
+    obs = {"observation.state": torch.randn(batch_size, STATE_DIM)}
+    if images:
+        obs["observation.images.cam"] = torch.rand(batch_size, 3, 24, 24)
+    return obs
+
+
+def test_condition_mask_hides_future_frames_only():
+    mask = condition_visibility_mask(n_action_tokens=4, n_memory_tokens=2, n_obs_tokens=2)
+    # columns: step, mem, mem, o_{t-1}, o_t ; rows: a_{t-1}, a_t, a_{t+1}, a_{t+2}
+    assert mask.tolist() == [
+        [False, False, False, False, True],
+        [False, False, False, False, False],
+        [False, False, False, False, False],
+        [False, False, False, False, False],
+    ]
+
+
+@pytest.mark.parametrize("images", [False, True])
+@pytest.mark.parametrize("memory", [True, False])
+def test_forward_backward_shapes(images, memory):
+    policy = tiny_policy(images=images, use_episodic_memory=memory)
+    batch = train_batch(policy, images=images)
+    loss, info = policy(batch)
+    assert loss.dim() == 0 and torch.isfinite(loss)
+    loss.backward()
+    grads = [p.grad for p in policy.get_optim_params()]
+    assert any(g is not None and g.abs().sum() > 0 for g in grads)
+    assert ("memory_frames" in info) is memory
+    per_sample, _ = policy(batch, reduction="none")
+    assert per_sample.shape == (4,)
+
+
+def test_memory_off_is_the_same_denoiser_without_memory_tokens():
+    on, off = tiny_policy(), tiny_policy(use_episodic_memory=False)
+    assert off.model.compressor is None and off.model.denoiser.memory_in is None
+    assert off.config.observation_delta_indices == [-1, 0]
+    shapes_on = {k: v.shape for k, v in on.model.denoiser.state_dict().items() if not k.startswith(("memory_in", "cond_pos"))}
+    shapes_off = {k: v.shape for k, v in off.model.denoiser.state_dict().items() if not k.startswith("cond_pos")}
+    assert shapes_on == shapes_off
+
+
+def test_padded_action_tokens_are_ignored_by_the_loss():
+    policy = tiny_policy(memory_dropout=0.0)
+    batch = train_batch(policy)
+    batch["action_is_pad"][:, -3:] = True
+    torch.manual_seed(0)
+    loss_a, _ = policy(batch)
+    batch["action"][:, -3:] += 100.0
+    torch.manual_seed(0)
+    loss_b, _ = policy(batch)
+    torch.testing.assert_close(loss_a, loss_b)
+
+
+def test_memory_dropout_zeroes_whole_sets_in_training_only():
+    policy = tiny_policy(memory_dropout=0.5)
+    memory = torch.ones(200, 2, 8)
+    torch.manual_seed(0)
+    dropped = policy.train()._drop_memory(memory)
+    per_sample = dropped.flatten(1)
+    assert ((per_sample == 0).all(1) | (per_sample == 1).all(1)).all()
+    assert 0.3 < (per_sample == 0).all(1).float().mean() < 0.7
+    assert torch.equal(policy.eval()._drop_memory(memory), memory)
+
+
+def test_ema_tracks_online_weights_and_is_used_for_inference():
+    policy = tiny_policy()
+    assert not any(p.requires_grad for p in policy.ema.parameters())
+    assert all(id(p) not in {id(q) for q in policy.ema.parameters()} for p in policy.get_optim_params())
+    with torch.no_grad():
+        for p in policy.model.parameters():
+            p.add_(1.0)
+    before = [p.clone() for p in policy.ema.model.parameters()]
+    policy.update()
+    first_decay = (1 + 0) / (10 + 0)
+    for p_ema, p_old, p_new in zip(policy.ema.model.parameters(), before, policy.model.parameters(), strict=True):
+        torch.testing.assert_close(p_ema, first_decay * p_old + (1 - first_decay) * p_new)
+    assert int(policy.ema.num_updates) == 1
+    assert policy.inference_model is policy.ema.model
+    assert tiny_policy(use_ema=False).inference_model is not None
+
+
+def test_ema_decay_warms_up_to_its_cap():
+    ema = ExponentialMovingAverage(torch.nn.Linear(2, 2), decay=0.999)
+    ema.num_updates.fill_(10**6)
+    assert ema.current_decay() == 0.999
+    assert ExponentialMovingAverage(torch.nn.Linear(2, 2), 0.999, warmup=False).current_decay() == 0.999
+
+
+def test_select_action_queue_and_reset():
+    policy = tiny_policy(n_action_steps=4, chunk_size=6).eval()
+    actions = [policy.select_action(frame()) for _ in range(9)]
+    assert all(a.shape == (2, ACTION_DIM) for a in actions)
+    assert int(policy._memory.step[0]) == 8
+    assert policy.predict_action_chunk(frame()).shape == (2, 4, ACTION_DIM)
+    policy.reset()
+    assert policy._memory is None and len(policy._action_queue) == 0
+
+
+def test_per_step_state_size_is_constant():
+    policy = tiny_policy(cache_size=4, subsample_ratio=1).eval()
+    sizes = []
+    for _ in range(40):
+        policy.select_action(frame())
+        memory = policy._memory
+        tensors = [memory.window, *vars(memory.compressor).values()]
+        sizes.append(sum(t.numel() for t in tensors))
+    assert len(set(sizes)) == 1
+
+
+def test_rows_are_independent_so_finished_envs_do_not_disturb_others():
+    """lerobot-eval keeps stepping rows whose env finished (and autoreset); their inputs must not change the
+    other rows' actions."""
+    policy = tiny_policy().eval()
+    torch.manual_seed(1)
+    frames = [frame(2) for _ in range(10)]
+    altered = [{k: v.clone() for k, v in f.items()} for f in frames]
+    for f in altered[5:]:
+        f["observation.state"][1] = torch.randn(STATE_DIM) * 10  # row 1 "finished" and restarted
+    outputs = []
+    for sequence in (frames, altered):
+        policy.reset()
+        torch.manual_seed(2)
+        outputs.append(torch.stack([policy.select_action(f) for f in sequence]))
+    torch.testing.assert_close(outputs[0][:, 0], outputs[1][:, 0])
+    assert not torch.allclose(outputs[0][5:, 1], outputs[1][5:, 1])
+
+
+def test_determinism_under_seed():
+    def run():
+        policy = tiny_policy(seed=7).eval()
+        torch.manual_seed(3)
+        return torch.stack([policy.select_action(frame()) for _ in range(10)])
+
+    torch.testing.assert_close(run(), run())
+
+
+def test_save_load_round_trip_gives_identical_actions(tmp_path):
+    policy = tiny_policy(images=True)
+    loss, _ = policy(train_batch(policy, images=True))
+    loss.backward()
+    policy.update()
+    policy.save_pretrained(tmp_path)
+    loaded = VpwemPolicy.from_pretrained(tmp_path)
+    assert loaded.config.summary_cache_mode == policy.config.summary_cache_mode
+    assert int(loaded.ema.num_updates) == 1
+    policy.eval()
+    torch.manual_seed(0)
+    observations = [frame(images=True) for _ in range(12)]
+    outputs = []
+    for p in (policy, loaded):
+        p.reset()
+        torch.manual_seed(5)
+        outputs.append(torch.stack([p.select_action(o) for o in observations]))
+    torch.testing.assert_close(outputs[0], outputs[1], rtol=0, atol=0)
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="summary_cache_mode"):
+        tiny_config(summary_cache_mode="both")
+    with pytest.raises(ValueError, match="n_action_steps"):
+        tiny_config(n_action_steps=9, chunk_size=8)
+    with pytest.raises(ValueError, match="divisible"):
+        tiny_config(dim_model=33)
+
+
+def test_error_on_missing_camera():
+    policy = tiny_policy(images=True).eval()
+    with pytest.raises(ValueError, match=r"Missing input `observation.images.cam`.*camera"):
+        policy.select_action(frame())
+
+
+def test_error_on_wrong_state_dim():
+    policy = tiny_policy().eval()
+    with pytest.raises(ValueError, match=r"observation.state.*expected \(B, 5\)"):
+        policy.select_action({"observation.state": torch.randn(2, STATE_DIM + 1)})
+    batch = train_batch(policy)
+    batch["observation.state"] = batch["observation.state"][..., :3]
+    with pytest.raises(ValueError, match=r"observation.state.*expected \(B, 24, 5\)"):
+        policy(batch)
+
+
+def test_error_on_nan_observation():
+    policy = tiny_policy().eval()
+    obs = frame()
+    obs["observation.state"][0, 1] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        policy.select_action(obs)
+    batch = train_batch(policy)
+    batch["action"][0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="`action` contains NaN"):
+        policy(batch)
+
+
+def test_error_on_time_axis_at_inference_and_batch_size_change():
+    policy = tiny_policy().eval()
+    with pytest.raises(ValueError, match="time axis"):
+        policy.select_action({"observation.state": torch.randn(2, 3, STATE_DIM)})
+    policy.select_action(frame(2))
+    with pytest.raises(ValueError, match="reset"):
+        policy.select_action(frame(3))
+
+
+def test_error_on_dataset_without_episodes():
+    class EmptyMeta:
+        total_episodes = 0
+        fps = 10
+
+    with pytest.raises(ValueError, match="no episodes"):
+        VpwemPolicy(tiny_config(), dataset_meta=EmptyMeta())
+
+
+def test_error_on_config_without_inputs():
+    config = tiny_config()
+    config.input_features = {}
+    with pytest.raises(ValueError, match="at least one input"):
+        config.validate_features()
