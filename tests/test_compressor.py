@@ -115,7 +115,7 @@ def test_receptive_field_recurrence_vs_input_cache(mode, survives):
     n_pushes = 3 * LAYERS * CACHE
     frames = torch.randn(1, n_pushes, DIM)
     perturbed = frames.clone()
-    perturbed[:, 0] += 5.0
+    perturbed[:, 0] += 3.0 * torch.randn(DIM)  # content change (a constant shift would vanish in the LayerNorm)
     _, base = unroll(compressor, frames)
     _, moved = unroll(compressor, perturbed)
     difference = (base[-1] - moved[-1]).abs().max().item()
@@ -129,7 +129,7 @@ def test_input_cache_receptive_field_is_n_times_s():
     n_pushes = LAYERS * CACHE + 2
     frames = torch.randn(1, n_pushes, DIM)
     perturbed = frames.clone()
-    perturbed[:, 0] += 5.0
+    perturbed[:, 0] += 3.0 * torch.randn(DIM)  # content change (a constant shift would vanish in the LayerNorm)
     _, base = unroll(compressor, frames)
     _, moved = unroll(compressor, perturbed)
     changed = [bool((a - b).abs().max() > 1e-5) for a, b in zip(base, moved, strict=True)]

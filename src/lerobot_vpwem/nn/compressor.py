@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F  # noqa: N812
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionSinusoidalPosEmb
 from torch import Tensor, nn
 
@@ -117,8 +118,13 @@ class ContextualMemoryCompressor(nn.Module):
         return CompressorState(obs_cache, obs_valid, summaries, summary_valid, memory)
 
     def stamp(self, frames: Tensor, timesteps: Tensor) -> Tensor:
-        """f_tau = o_tau + PE(tau), with a float sinusoidal PE (an integer-dtype PE collapses to 2 live dims)."""
-        return frames + self.time_embedding(timesteps.float()).to(frames.dtype)
+        """f_tau = LN(o_tau) + PE(tau), with a float sinusoidal PE (an integer-dtype PE collapses to 2 live dims).
+
+        The parameter-free LayerNorm puts the frame on the PE's scale: the encoder is trained through the
+        working memory only, so its output scale is arbitrary, and a PE that dwarfs it would bury the content.
+        """
+        content = F.layer_norm(frames, frames.shape[-1:])
+        return content + self.time_embedding(timesteps.float()).to(frames.dtype)
 
     def push(self, state: CompressorState, frames: Tensor, timesteps: Tensor, mask: Tensor) -> CompressorState:
         """Push one frame per row. frames (B, D) working-memory embeddings leaving the window; timesteps (B,)
@@ -143,7 +149,8 @@ class ContextualMemoryCompressor(nn.Module):
             raise ValueError("Memory frames must be right-aligned: a valid slot cannot precede an invalid one.")
         with torch.no_grad():
             state = self.empty_state(batch)
-            for k in range(n_frames - 1):
+            first = int(valid.any(dim=0).long().argmax()) if bool(valid.any()) else n_frames
+            for k in range(first, n_frames - 1):  # leading slots that no row uses change nothing: skip them
                 state = self.push(state, frames[:, k], timesteps[:, k], valid[:, k])
         last = valid[:, -1]
         obs_cache, obs_valid = fifo_append(state.obs_cache, state.obs_valid, self.stamp(frames[:, -1], timesteps[:, -1]).detach(), last)

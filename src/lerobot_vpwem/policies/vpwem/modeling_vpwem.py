@@ -124,7 +124,7 @@ class VpwemPolicy(PreTrainedPolicy):
 
     # --- training -------------------------------------------------------------------------------------
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
-        check_training_batch(batch, self.config, self.model.encoder.input_keys)
+        batch = check_training_batch(batch, self.config, self.model.encoder.input_keys)
         working, episodic, info = self.encode_history(batch)
         loss = self._diffusion_loss(batch, working, self._drop_memory(episodic))  # (B, T_a, A)
         weight = self._loss_weight(batch, loss)

@@ -50,8 +50,22 @@ def check_frame_batch(batch: dict, config, keys: list[str]) -> dict[str, Tensor]
     return frame
 
 
-def check_training_batch(batch: dict, config, keys: list[str]) -> None:
-    """Histories key -> (B, T, *feature_shape) with T = len(observation_delta_indices); action (B, T_a, A)."""
+def _restore_unit_axis(batch: dict, keys: list[str], config) -> dict:
+    """LeRobotDataset returns features of shape (1,) without their last axis; put it back."""
+    features = {**config.input_features, **config.output_features}
+    restored = dict(batch)
+    for key in keys:
+        if key in batch and tuple(features[key].shape) == (1,) and batch[key].dim() == 2:
+            restored[key] = batch[key].unsqueeze(-1)
+    return restored
+
+
+def check_training_batch(batch: dict, config, keys: list[str]) -> dict:
+    """Histories key -> (B, T, *feature_shape) with T = len(observation_delta_indices); action (B, T_a, A).
+
+    Returns the batch with unit feature axes restored.
+    """
+    batch = _restore_unit_axis(batch, [*keys, ACTION], config)
     history_len = len(config.observation_delta_indices)
     for key in keys:
         if key not in batch:
@@ -75,6 +89,7 @@ def check_training_batch(batch: dict, config, keys: list[str]) -> None:
             f"(n_obs_steps - 1 past + chunk_size future actions of dim {action_dim})."
         )
     _check_finite(ACTION, action)
+    return batch
 
 
 def history_padding(batch: dict) -> Tensor:

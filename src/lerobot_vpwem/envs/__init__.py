@@ -1,0 +1,25 @@
+"""Memory tasks shipped as LeRobot env plugins: ``cue_recall`` (pure numpy) and ``reacher_memory`` (MuJoCo).
+
+Importing this package registers the gym ids ``gym_cue_recall/CueRecall-v0`` and
+``gym_reacher_memory/ReacherMemory-v0`` (the ids LeRobot's ``EnvConfig.create_envs`` derives from
+``--env.type`` and ``--env.task``) and the matching ``EnvConfig`` types. It stays cheap: the env
+classes, and MuJoCo, are only imported when gym makes an env.
+"""
+
+from gymnasium.envs.registration import register, registry
+
+from lerobot_vpwem.envs.configs import CueRecallEnv, ReacherMemoryEnv
+
+_GYM_IDS = {
+    "gym_cue_recall/CueRecall-v0": ("lerobot_vpwem.envs.cue_recall:CueRecall", CueRecallEnv().episode_length),
+    "gym_reacher_memory/ReacherMemory-v0": (
+        "lerobot_vpwem.envs.reacher_memory:ReacherMemory",
+        ReacherMemoryEnv().episode_length,
+    ),
+}
+
+for _gym_id, (_entry_point, _steps) in _GYM_IDS.items():
+    if _gym_id not in registry:
+        register(id=_gym_id, entry_point=_entry_point, max_episode_steps=_steps)
+
+__all__ = ["CueRecallEnv", "ReacherMemoryEnv"]

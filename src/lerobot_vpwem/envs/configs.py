@@ -1,0 +1,109 @@
+"""LeRobot ``EnvConfig`` types for the bundled memory tasks (``--env.type=cue_recall|reacher_memory``).
+
+LeRobot builds the env as ``gym.make(f"gym_{type}/{task}", **gym_kwargs)``, so every task knob is a
+config field forwarded through ``gym_kwargs``; ``features`` are derived from the knobs in
+``__post_init__`` so they always match what the env emits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
+
+from lerobot_vpwem.envs import cue_recall, reacher_memory
+
+
+def _features_map() -> dict[str, str]:
+    return {ACTION: ACTION, "agent_pos": OBS_STATE, "pixels": OBS_IMAGE}
+
+
+def _features(
+    state_dim: int, action_dim: int, obs_type: str, height: int, width: int
+) -> dict[str, PolicyFeature]:
+    """Env-side features; VISUAL shapes are HWC as LeRobot expects from envs."""
+    features = {
+        ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,)),
+        "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(state_dim,)),
+    }
+    if obs_type == "pixels_agent_pos":
+        features["pixels"] = PolicyFeature(type=FeatureType.VISUAL, shape=(height, width, 3))
+    return features
+
+
+@EnvConfig.register_subclass("cue_recall")
+@dataclass
+class CueRecallEnv(EnvConfig):
+    task: str | None = "CueRecall-v0"
+    fps: int = cue_recall.FPS
+    episode_length: int = 20
+    n_choices: int = 3
+    cue_steps: int = 2
+    go_step: int = 12
+    success_threshold: float = 0.25
+    obs_type: str = "agent_pos"
+    render_mode: str = "rgb_array"
+    observation_height: int = 32
+    observation_width: int = 32
+    features_map: dict[str, str] = field(default_factory=_features_map)
+
+    def __post_init__(self):
+        self.features = _features(
+            self.n_choices + 2, 1, self.obs_type, self.observation_height, self.observation_width
+        )
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            "n_choices": self.n_choices,
+            "cue_steps": self.cue_steps,
+            "go_step": self.go_step,
+            "episode_length": self.episode_length,
+            "success_threshold": self.success_threshold,
+            "obs_type": self.obs_type,
+            "render_mode": self.render_mode,
+            "observation_height": self.observation_height,
+            "observation_width": self.observation_width,
+            "max_episode_steps": self.episode_length,
+        }
+
+
+@EnvConfig.register_subclass("reacher_memory")
+@dataclass
+class ReacherMemoryEnv(EnvConfig):
+    task: str | None = "ReacherMemory-v0"
+    fps: int = reacher_memory.FPS
+    episode_length: int = 50
+    n_targets: int = 3
+    target_radius: float = 0.15
+    cue_steps: int = 5
+    go_step: int = 15
+    success_threshold: float = 0.03
+    obs_type: str = "agent_pos"
+    render_mode: str = "rgb_array"
+    observation_height: int = 64
+    observation_width: int = 64
+    features_map: dict[str, str] = field(default_factory=_features_map)
+
+    def __post_init__(self):
+        self.features = _features(
+            len(reacher_memory.STATE_NAMES), 2, self.obs_type, self.observation_height, self.observation_width
+        )
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            "n_targets": self.n_targets,
+            "target_radius": self.target_radius,
+            "cue_steps": self.cue_steps,
+            "go_step": self.go_step,
+            "episode_length": self.episode_length,
+            "success_threshold": self.success_threshold,
+            "obs_type": self.obs_type,
+            "render_mode": self.render_mode,
+            "observation_height": self.observation_height,
+            "observation_width": self.observation_width,
+            "max_episode_steps": self.episode_length,
+        }

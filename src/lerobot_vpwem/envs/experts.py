@@ -1,0 +1,39 @@
+"""Scripted experts by env type, and relative action noise for more diverse demonstrations.
+
+Noise is scaled by the magnitude of the clean action (SIMULATORS.md §5): plain Gaussian noise keeps an
+arm from ever coming to rest on its goal, whereas relative noise vanishes as the expert settles.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import gymnasium as gym
+import numpy as np
+
+from lerobot_vpwem.envs.cue_recall import cue_recall_expert
+from lerobot_vpwem.envs.reacher_expert import reacher_memory_expert
+
+Expert = Callable[[gym.Env], np.ndarray]
+
+EXPERTS: dict[str, Expert] = {
+    "cue_recall": cue_recall_expert,
+    "reacher_memory": reacher_memory_expert,
+}
+# CueRecall is judged on a single final position, so it is collected clean by default.
+DEFAULT_NOISE: dict[str, float] = {"cue_recall": 0.0, "reacher_memory": 0.1}
+
+
+class NoisyExpert:
+    """Wrap a clean expert: ``a + noise * |a| * N(0, 1)``, clipped to the action space."""
+
+    def __init__(self, expert: Expert, noise: float, seed: int | None = None):
+        self.expert = expert
+        self.noise = noise
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, env: gym.Env) -> np.ndarray:
+        action = self.expert(env)
+        noisy = action + self.noise * np.abs(action) * self.rng.standard_normal(action.shape)
+        space = env.action_space
+        return np.clip(noisy, space.low, space.high).astype(np.float32)
