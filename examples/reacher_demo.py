@@ -87,7 +87,7 @@ def train_and_evaluate(name: str, flags: list[str], dataset: Path, args, progres
             f"--batch_size={args.batch_size}",
             f"--save_freq={args.steps}",
             "--log_freq=100",
-            "--num_workers=2",
+            "--num_workers=1",  # one loader beside the trainer: 2 workers only fight it for the 2 cores
             f"--seed={args.seed}",
             *DEMO_POLICY,
             *flags,

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from lerobot_vpwem.policies.vpwem.history import select_memory_frames
+from lerobot_vpwem.policies.vpwem.history import select_memory_frames, strided_memory_frames
 
 from helpers import STATE_DIM, history_batch, tiny_policy
 
@@ -54,7 +54,7 @@ def test_too_few_slots_keep_the_newest_segments():
 def test_inference_memory_equals_training_memory(n_obs):
     """Unrolling select_action's caches frame by frame gives the episodic memory that training computes
     from the same episode's history (memory_frame_choice='first', eval mode so no dropout)."""
-    policy = tiny_policy(memory_frame_choice="first", use_ema=False, n_obs_steps=n_obs).eval()
+    policy = tiny_policy(history_sampling="dense", memory_frame_choice="first", use_ema=False, n_obs_steps=n_obs).eval()
     length = 20
     episode = {"observation.state": torch.randn(1, length, STATE_DIM)}
     memories = []
@@ -67,3 +67,40 @@ def test_inference_memory_equals_training_memory(n_obs):
             working, episodic, _ = policy.encode_history(batch)
             torch.testing.assert_close(episodic, memories[t][0], atol=1e-5, rtol=1e-4)
             torch.testing.assert_close(working, memories[t][1], atol=1e-5, rtol=1e-4)
+
+
+def test_strided_slots_hit_each_segment_once_at_the_sample_phase():
+    frames = strided_memory_frames(torch.tensor([1, 2, 13, 40]), n_slots=5, n_obs_steps=2, ratio=5)
+    pushed = [row[valid].tolist() for row, valid in zip(frames.timesteps, frames.valid, strict=True)]
+    assert pushed == [[], [0], [1, 6, 11], [18, 23, 28, 33, 38]]  # t=40: history cut keeps the newest 5
+    assert frames.positions[0].tolist() == [0, 1, 2, 3, 4]
+
+
+def test_strided_delta_indices_fetch_only_the_memory_candidates():
+    policy = tiny_policy(max_history_frames=24, subsample_ratio=3, n_obs_steps=2)
+    assert policy.config.observation_delta_indices == [-23, -20, -17, -14, -11, -8, -5, -2, -1, 0]
+    assert policy.config.max_memory_frames == 8
+
+
+@pytest.mark.parametrize("n_obs", [1, 2])
+def test_strided_training_memory_equals_inference_at_the_inference_phase(n_obs):
+    """When (t - L) is a multiple of the ratio, the strided sample pushes exactly inference's frames."""
+    policy = tiny_policy(use_ema=False, n_obs_steps=n_obs).eval()
+    ratio, length = policy.config.subsample_ratio, 22
+    episode = {"observation.state": torch.randn(1, length, STATE_DIM)}
+    memories = []
+    with torch.no_grad():
+        for t in range(length):
+            policy._observe({"observation.state": episode["observation.state"][:, t]})
+            memories.append(policy._memory.compressor.memory.clone())
+        for t in range(n_obs, length, ratio):
+            _, episodic, _ = policy.encode_history(history_batch(policy.config, episode, torch.tensor([t])))
+            torch.testing.assert_close(episodic, memories[t], atol=1e-5, rtol=1e-4)
+
+
+def test_padding_that_disagrees_with_timestamps_is_rejected():
+    policy = tiny_policy()
+    batch = history_batch(policy.config, {"observation.state": torch.randn(2, 30, STATE_DIM)}, torch.tensor([3, 20]))
+    batch["timestamp"] = batch["timestamp"] + 0.5  # 5 frames off at 10 fps
+    with pytest.raises(ValueError, match="disagree"):
+        policy.encode_history(batch)

@@ -196,7 +196,7 @@ def test_error_on_wrong_state_dim():
         policy.select_action({"observation.state": torch.randn(2, STATE_DIM + 1)})
     batch = train_batch(policy)
     batch["observation.state"] = batch["observation.state"][..., :3]
-    with pytest.raises(ValueError, match=r"observation.state.*expected \(B, 24, 5\)"):
+    with pytest.raises(ValueError, match=r"observation.state.*expected \(B, 10, 5\)"):
         policy(batch)
 
 

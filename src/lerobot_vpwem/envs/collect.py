@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import gymnasium as gym
+from datasets.utils import logging as datasets_logging
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.factory import make_env_config
@@ -87,22 +88,29 @@ def collect_dataset(
         root=root,
         use_videos=video,
     )
-    successes = 0
-    bar = tqdm(range(n_episodes), desc=f"collecting {env_name}", unit="ep", disable=not progress)
-    for i in bar:
-        expert = NoisyExpert(EXPERTS[env_name], noise, seed=seed + i)
-        obs, info = env.reset(seed=seed + i)
-        done = False
-        while not done:
-            action = expert(env)
-            frame = {cfg.features_map[key]: value for key, value in obs.items()}
-            dataset.add_frame({**frame, ACTION: action, "task": task})
-            obs, _, terminated, truncated, info = env.step(action)
-            done = terminated or truncated
-        successes += bool(info["is_success"])
-        dataset.save_episode()
-        bar.set_postfix(success=f"{successes / (i + 1):.3f}")
-    dataset.finalize()
+    # save_episode() shows a `datasets` progress bar per episode; ours already counts episodes.
+    bars_were_on = datasets_logging.is_progress_bar_enabled()
+    datasets_logging.disable_progress_bars()
+    try:
+        successes = 0
+        bar = tqdm(range(n_episodes), desc=f"collecting {env_name}", unit="ep", disable=not progress)
+        for i in bar:
+            expert = NoisyExpert(EXPERTS[env_name], noise, seed=seed + i)
+            obs, info = env.reset(seed=seed + i)
+            done = False
+            while not done:
+                action = expert(env)
+                frame = {cfg.features_map[key]: value for key, value in obs.items()}
+                dataset.add_frame({**frame, ACTION: action, "task": task})
+                obs, _, terminated, truncated, info = env.step(action)
+                done = terminated or truncated
+            successes += bool(info["is_success"])
+            dataset.save_episode()
+            bar.set_postfix(success=f"{successes / (i + 1):.3f}")
+        dataset.finalize()
+    finally:
+        if bars_were_on:
+            datasets_logging.enable_progress_bars()
     env.close()
     return Path(dataset.root), successes / n_episodes
 

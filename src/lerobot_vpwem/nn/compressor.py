@@ -139,7 +139,7 @@ class ContextualMemoryCompressor(nn.Module):
         """Episodic memory after pushing a sequence of frames (training path).
 
         frames (B, K, D), timesteps (B, K), valid (B, K) right-aligned (a row's pushes occupy its last slots).
-        Only the last pass keeps a gradient: earlier passes just fill the (detached) caches.
+        Only the last pass keeps a gradient (and dropout): earlier passes just fill the (detached) caches.
         Returns (B, M, D).
         """
         batch, n_frames = valid.shape
@@ -147,11 +147,18 @@ class ContextualMemoryCompressor(nn.Module):
             return self.empty_state(batch).memory
         if bool((valid[:, :-1] & ~valid[:, 1:]).any()):
             raise ValueError("Memory frames must be right-aligned: a valid slot cannot precede an invalid one.")
-        with torch.no_grad():
-            state = self.empty_state(batch)
-            first = int(valid.any(dim=0).long().argmax()) if bool(valid.any()) else n_frames
-            for k in range(first, n_frames - 1):  # leading slots that no row uses change nothing: skip them
-                state = self.push(state, frames[:, k], timesteps[:, k], valid[:, k])
+        # The prefix only rebuilds what inference would have cached, so it runs as inference does: without
+        # gradient and without dropout (only the last pass is a training pass).
+        was_training = self.training
+        try:
+            self.eval()
+            with torch.no_grad():
+                state = self.empty_state(batch)
+                first = int(valid.any(dim=0).long().argmax()) if bool(valid.any()) else n_frames
+                for k in range(first, n_frames - 1):  # leading slots that no row uses change nothing: skip
+                    state = self.push(state, frames[:, k], timesteps[:, k], valid[:, k])
+        finally:
+            self.train(was_training)
         last = valid[:, -1]
         obs_cache, obs_valid = fifo_append(state.obs_cache, state.obs_valid, self.stamp(frames[:, -1], timesteps[:, -1]).detach(), last)
         # Rows with no push at all have empty caches here, so this pass yields their empty-memory output too.

@@ -13,6 +13,7 @@ from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 
 SUMMARY_CACHE_MODES = ("output", "input")
 MEMORY_FRAME_CHOICES = ("random", "first")
+HISTORY_SAMPLINGS = ("strided", "dense")
 NOISE_SCHEDULERS = ("DDPM", "DDIM")
 
 
@@ -36,6 +37,11 @@ class VpwemConfig(PreTrainedConfig):
     # Longest history (in frames, current frame included) a training sample carries. Frames older than
     # this are cut, so set it to the longest episode to train on whole-episode histories.
     max_history_frames: int = 128
+    # How a training sample gets its memory frames from the dataset (see `history.py`):
+    # "strided": fetch only every `subsample_ratio`-th frame before the window (t-L, t-L-r, ...): one frame
+    #   per segment at a per-sample phase, `subsample_ratio` times cheaper to load than "dense";
+    # "dense": fetch every frame and pick one per segment with `memory_frame_choice`.
+    history_sampling: str = "strided"
 
     # --- Observation encoder ---------------------------------------------------------------------
     dim_model: int = 256  # D: one embedding per frame, shared by all modules
@@ -60,8 +66,8 @@ class VpwemConfig(PreTrainedConfig):
     # "input": each block caches its input queries, as the reference code does (receptive field N*S pushes).
     summary_cache_mode: str = "output"
     subsample_ratio: int = 5  # one memory frame per segment of this many frames (paper: 5 MIKASA / 20 others)
-    # Which frame of a segment is pushed in training: "random" (the paper's robustness trick) or "first"
-    # (exactly what inference pushes). Inference always pushes the segment's first frame.
+    # With dense histories, which frame of a segment is pushed in training: "random" (the paper's robustness
+    # trick) or "first" (exactly what inference pushes). Inference always pushes the segment's first frame.
     memory_frame_choice: str = "random"
     memory_dropout: float = 0.3  # whole-set zeroing of the episodic memory per training sample
 
@@ -127,6 +133,7 @@ class VpwemConfig(PreTrainedConfig):
         _require(self.n_memory_tokens >= 1, "`n_memory_tokens` must be >= 1.")
         _choice("summary_cache_mode", self.summary_cache_mode, SUMMARY_CACHE_MODES)
         _choice("memory_frame_choice", self.memory_frame_choice, MEMORY_FRAME_CHOICES)
+        _choice("history_sampling", self.history_sampling, HISTORY_SAMPLINGS)
         _choice("noise_scheduler_type", self.noise_scheduler_type, NOISE_SCHEDULERS)
         _choice("prediction_type", self.prediction_type, ("epsilon", "sample"))
         _require(0.0 <= self.memory_dropout < 1.0, f"`memory_dropout` must be in [0, 1), got {self.memory_dropout}.")
@@ -149,21 +156,30 @@ class VpwemConfig(PreTrainedConfig):
 
     @property
     def max_memory_frames(self) -> int:
-        """Upper bound on the frames one training sample pushes into the compressor.
-
-        The out-of-window part of the history spans ``max_history_frames - n_obs_steps`` frames, which
-        touch at most ``ceil(span / ratio) + 1`` segments when the history is cut mid-segment.
-        """
-        span = self.max_history_frames - self.n_obs_steps
-        return math.ceil(span / self.subsample_ratio) + 1 if self.use_episodic_memory else 0
+        """Memory slots of one training sample: the frames it can push into the compressor."""
+        if not self.use_episodic_memory:
+            return 0
+        span = self.max_history_frames - self.n_obs_steps  # out-of-window frames a sample can see
+        if self.history_sampling == "strided":
+            return (span - 1) // self.subsample_ratio + 1 if span > 0 else 0
+        # A span cut mid-segment touches at most ceil(span / ratio) + 1 segments.
+        return math.ceil(span / self.subsample_ratio) + 1
 
     # --- LeRobot contract -------------------------------------------------------------------------
     @property
     def observation_delta_indices(self) -> list[int]:
-        # The whole (capped) history: the policy subsamples memory frames per sample, and the frames it
-        # needs depend on where the sample sits in its episode. The memory-off baseline only needs L frames.
-        first = -(self.max_history_frames - 1) if self.use_episodic_memory else 1 - self.n_obs_steps
-        return list(range(first, 1))
+        """Working window (1-L .. 0) plus the memory candidates; the same offsets for every obs key.
+
+        The memory-off baseline only needs the window. VPWEM needs the (capped) history because the frames
+        it pushes depend on where the sample sits in its episode.
+        """
+        window = list(range(1 - self.n_obs_steps, 1))
+        if not self.use_episodic_memory:
+            return window
+        if self.history_sampling == "dense":
+            return list(range(-(self.max_history_frames - 1), 1))
+        strided = [-self.n_obs_steps - j * self.subsample_ratio for j in range(self.max_memory_frames)]
+        return sorted(strided) + window
 
     @property
     def action_delta_indices(self) -> list[int]:

@@ -1,14 +1,18 @@
 """Which history frames a training sample pushes into the memory compressor.
 
-A training sample at episode frame t carries a dense history of T frames (offsets -(T-1)..0, clamped at the
-episode start with ``*_is_pad`` flags). Frames <= t - L have left the working window. They are grouped into
-segments [k*r, (k+1)*r) counted from the episode start, and one frame per segment is pushed, oldest first:
-- "first": the segment's first frame, exactly what inference pushes (it pushes frame k*r once it leaves the
-  window);
-- "random": a uniform frame of the segment among those that have left the window (the paper's
-  robustness trick).
-Segments whose frames fall before the history cut (t - T + 1) are dropped, like inference's FIFO caches would
-have long forgotten their oldest entries anyway.
+At episode frame t, frames <= t - L have left the working window. Inference pushes one frame per segment
+[k*r, (k+1)*r) counted from the episode start: the segment's first frame, once it leaves the window.
+Training reproduces this from the sample's history in one of two ways (``history_sampling``):
+
+- "strided": the dataset delivers frames t-L, t-L-r, t-L-2r, ... (oldest first, then the window). They hit
+  every segment that has left the window exactly once, at the phase (t - L) mod r, so across samples every
+  phase is seen, the inference one ((t - L) mod r = 0) included. It loads r times fewer frames.
+- "dense": the dataset delivers every frame of the last T; one frame per segment is then picked, the first
+  ("first", exactly inference's schedule) or a uniform one among those that left the window ("random",
+  the paper's robustness trick).
+
+Slots are right-aligned (a row's pushes occupy its last slots) and frames before the episode start or the
+history cut are invalid, like the FIFO caches at inference would hold nothing for them.
 """
 
 from __future__ import annotations
@@ -26,6 +30,14 @@ class MemoryFrames:
     valid: Tensor  # (B, K) bool, right-aligned: each row's pushes occupy its last slots
 
 
+def strided_memory_frames(current: Tensor, n_slots: int, n_obs_steps: int, ratio: int) -> MemoryFrames:
+    """current (B,) long. The history's first ``n_slots`` entries are frames t-L-(K-1)r .. t-L."""
+    slot = torch.arange(n_slots, device=current.device)
+    timesteps = current[:, None] - n_obs_steps - (n_slots - 1 - slot)[None, :] * ratio  # (B, K)
+    valid = timesteps >= 0
+    return MemoryFrames(positions=slot.expand_as(timesteps), timesteps=timesteps.clamp(min=0), valid=valid)
+
+
 def select_memory_frames(
     current: Tensor,
     history_len: int,
@@ -35,7 +47,8 @@ def select_memory_frames(
     choice: str,
     generator: torch.Generator | None = None,
 ) -> MemoryFrames:
-    """current (B,) long: the sample's episode frame index t. Returns K = n_slots pushes per row."""
+    """Dense history of ``history_len`` frames. current (B,) long: the sample's episode frame index t.
+    Returns K = n_slots pushes per row."""
     lo = (current - (history_len - 1)).clamp(min=0)  # earliest fetched real frame
     last_out = current - n_obs_steps  # newest frame that has left the window (< 0: none yet)
     k_last = torch.div(last_out, ratio, rounding_mode="floor")  # (B,)

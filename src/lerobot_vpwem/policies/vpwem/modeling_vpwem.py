@@ -24,7 +24,7 @@ from lerobot_vpwem.nn.denoiser import CausalTransformerDenoiser
 from lerobot_vpwem.nn.ema import ExponentialMovingAverage
 from lerobot_vpwem.nn.encoder import ObservationEncoder
 from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig
-from lerobot_vpwem.policies.vpwem.history import select_memory_frames
+from lerobot_vpwem.policies.vpwem.history import select_memory_frames, strided_memory_frames
 from lerobot_vpwem.policies.vpwem.validation import (
     check_dataset_meta,
     check_frame_batch,
@@ -146,38 +146,42 @@ class VpwemPolicy(PreTrainedPolicy):
             return working, None, {}
 
         is_pad = history_padding(batch)  # (B, T)
-        current = self._current_frame_index(batch, is_pad, history_len)
-        frames = select_memory_frames(
-            current, history_len, n_obs, config.subsample_ratio, config.max_memory_frames, config.memory_frame_choice
-        )
-        if bool(is_pad.gather(1, frames.positions)[frames.valid].any()):
-            raise ValueError(
-                "A memory frame fell on a padded history slot: the sample's frame index disagrees with its "
-                "`*_is_pad` flags. Check that the dataset's timestamps equal frame_index / fps."
+        current = self._current_frame_index(batch, is_pad)
+        if config.history_sampling == "strided":
+            frames = strided_memory_frames(current, config.max_memory_frames, n_obs, config.subsample_ratio)
+        else:
+            frames = select_memory_frames(
+                current, history_len, n_obs, config.subsample_ratio, config.max_memory_frames, config.memory_frame_choice
             )
         with torch.no_grad():  # cached frames are detached anyway: no graph through the encoder
             memory_frames = self._encode_memory_frames(history, frames.positions, frames.valid)
         episodic = self.model.compressor(memory_frames, frames.timesteps, frames.valid)
         return working, episodic, {"memory_frames": frames.valid.sum(1).float().mean().item()}
 
-    def _current_frame_index(self, batch: dict[str, Tensor], is_pad: Tensor, history_len: int) -> Tensor:
-        """(B,) episode frame index of each sample's current frame."""
-        n_pad = is_pad.sum(dim=1)
+    def _current_frame_index(self, batch: dict[str, Tensor], is_pad: Tensor) -> Tensor:
+        """(B,) episode frame index of each sample's current frame.
+
+        From ``timestamp * fps`` when the fps is known (lerobot-train passes ``dataset_meta``); else, for
+        dense histories, from the number of padded slots, which only works while the history reaches the
+        episode start. Either way it is checked against the padding flags.
+        """
+        offsets = torch.tensor(self.config.observation_delta_indices, device=is_pad.device)
         if "timestamp" in batch and self.dataset_fps:
             current = torch.round(batch["timestamp"].float() * self.dataset_fps).long()
-            if not torch.equal((history_len - 1 - current).clamp(min=0), n_pad):
-                raise ValueError(
-                    "`timestamp * fps` disagrees with the history's `*_is_pad` flags; the dataset's timestamps "
-                    "must equal frame_index / fps."
-                )
-            return current
-        if bool((n_pad == 0).any()):
+        elif self.config.history_sampling == "dense" and not bool((~is_pad[:, 0]).any()):
+            current = -offsets[0] - is_pad.sum(dim=1)
+        else:
             raise ValueError(
-                "Some samples' histories do not reach their episode start, so their frame index is unknown. "
-                "Build the policy with `dataset_meta` (lerobot-train does) and keep `timestamp` in the batch, "
-                "or raise `max_history_frames` above the longest episode."
+                "Cannot tell where the samples sit in their episodes. Build the policy with `dataset_meta` "
+                "(lerobot-train does) and keep `timestamp` in the batch, or use history_sampling='dense' with "
+                "`max_history_frames` above the longest episode."
             )
-        return history_len - 1 - n_pad
+        if not torch.equal(current[:, None] + offsets[None, :] < 0, is_pad):
+            raise ValueError(
+                "The samples' `*_is_pad` flags disagree with their frame index (`timestamp * fps`); the dataset's "
+                "timestamps must equal frame_index / fps."
+            )
+        return current
 
     def _encode_memory_frames(self, history: dict[str, Tensor], positions: Tensor, valid: Tensor) -> Tensor:
         """Encode only the frames that are pushed. Returns (B, K, D), zeros in invalid slots."""
