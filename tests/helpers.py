@@ -1,6 +1,12 @@
-"""Small builders shared by the tests: configs and synthetic training batches (no dataset needed)."""
+"""Small builders shared by the tests: configs, synthetic batches (no dataset needed), and CLI runners."""
 
 from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
@@ -11,7 +17,7 @@ from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy
 STATE_DIM, ACTION_DIM = 5, 2
 
 
-def tiny_config(images: bool = False, **overrides) -> VpwemConfig:
+def tiny_config(images: bool = False, config_cls: type[VpwemConfig] = VpwemConfig, **overrides) -> VpwemConfig:
     features = {"observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,))}
     if images:
         features["observation.images.cam"] = PolicyFeature(FeatureType.VISUAL, (3, 24, 24))
@@ -31,12 +37,12 @@ def tiny_config(images: bool = False, **overrides) -> VpwemConfig:
         vision_backbone="resnet18",
     )
     kwargs.update(overrides)
-    return VpwemConfig(**kwargs)
+    return config_cls(**kwargs)
 
 
-def tiny_policy(seed: int = 0, fps: int = 10, **overrides) -> VpwemPolicy:
+def tiny_policy(seed: int = 0, fps: int = 10, policy_cls: type[VpwemPolicy] = VpwemPolicy, **overrides) -> VpwemPolicy:
     torch.manual_seed(seed)
-    policy = VpwemPolicy(tiny_config(**overrides))
+    policy = policy_cls(tiny_config(config_cls=policy_cls.config_class, **overrides))
     policy.dataset_fps = fps
     return policy
 
@@ -60,3 +66,78 @@ def history_batch(config: VpwemConfig, episodes: dict[str, torch.Tensor], curren
     batch["action_is_pad"] = torch.zeros(current.shape[0], config.n_action_tokens, dtype=torch.bool)
     batch["timestamp"] = current.float() / fps
     return batch
+
+
+def train_batch(policy, batch_size=4, length=30, images=False):
+    current = torch.randint(0, length, (batch_size,))
+    episodes = {"observation.state": torch.randn(batch_size, length, STATE_DIM)}
+    if images:
+        episodes["observation.images.cam"] = torch.rand(batch_size, length, 3, 24, 24)
+    return history_batch(policy.config, episodes, current)
+
+
+def frame(batch_size=2, images=False):
+    obs = {"observation.state": torch.randn(batch_size, STATE_DIM)}
+    if images:
+        obs["observation.images.cam"] = torch.rand(batch_size, 3, 24, 24)
+    return obs
+
+
+# --- LeRobot's real entry points, in subprocesses (offline) -------------------------------------------------
+BIN = Path(sys.executable).parent
+TINY_POLICY = [
+    "--policy.device=cpu",
+    "--policy.dim_model=32",
+    "--policy.denoiser_layers=1",
+    "--policy.denoiser_heads=2",
+    "--policy.compressor_heads=2",
+    "--policy.spatial_softmax_num_keypoints=8",
+    "--policy.max_history_frames=20",
+    "--policy.num_train_timesteps=5",
+]
+
+
+def run_cli(command: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    result = subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, f"{' '.join(command)}\n--- stdout\n{result.stdout[-4000:]}\n--- stderr\n{result.stderr[-6000:]}"
+    return result
+
+
+def cli_train(tmp_path: Path, dataset: Path, out: str, *extra: str, policy_type: str = "vpwem") -> Path:
+    """4 steps of lerobot-train on a local cue_recall dataset, checkpoints at steps 2 and 4. Returns the output dir."""
+    run_cli(
+        [
+            str(BIN / "lerobot-train"),
+            f"--policy.type={policy_type}",
+            "--dataset.repo_id=local/cue_recall",
+            f"--dataset.root={dataset}",
+            f"--output_dir={tmp_path / out}",
+            "--steps=4",
+            "--save_freq=2",
+            "--batch_size=4",
+            "--num_workers=0",
+            "--log_freq=1",
+            *TINY_POLICY,
+            *extra,
+        ],
+        tmp_path,
+    )
+    return tmp_path / out
+
+
+def cli_eval(tmp_path: Path, checkpoint: Path, *extra: str) -> dict:
+    """lerobot-eval of a checkpoint on cue_recall (CPU, batches of 2). Returns eval_info.json."""
+    run_cli(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={checkpoint}",
+            "--env.type=cue_recall",
+            "--eval.batch_size=2",
+            "--policy.device=cpu",
+            f"--output_dir={tmp_path / 'eval'}",
+            *extra,
+        ],
+        tmp_path,
+    )
+    return json.loads((tmp_path / "eval" / "eval_info.json").read_text())

@@ -7,22 +7,7 @@ from lerobot_vpwem.nn.denoiser import condition_visibility_mask
 from lerobot_vpwem.nn.ema import ExponentialMovingAverage
 from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy
 
-from helpers import ACTION_DIM, STATE_DIM, history_batch, tiny_config, tiny_policy
-
-
-def train_batch(policy, batch_size=4, length=30, images=False):
-    current = torch.randint(0, length, (batch_size,))
-    episodes = {"observation.state": torch.randn(batch_size, length, STATE_DIM)}
-    if images:
-        episodes["observation.images.cam"] = torch.rand(batch_size, length, 3, 24, 24)
-    return history_batch(policy.config, episodes, current)
-
-
-def frame(batch_size=2, images=False):
-    obs = {"observation.state": torch.randn(batch_size, STATE_DIM)}
-    if images:
-        obs["observation.images.cam"] = torch.rand(batch_size, 3, 24, 24)
-    return obs
+from helpers import ACTION_DIM, STATE_DIM, frame, tiny_config, tiny_policy, train_batch
 
 
 def test_condition_mask_hides_future_frames_only():
@@ -221,13 +206,17 @@ def test_error_on_time_axis_at_inference_and_batch_size_change():
         policy.select_action(frame(3))
 
 
-def test_error_on_dataset_without_episodes():
-    class EmptyMeta:
-        total_episodes = 0
-        fps = 10
+def test_error_on_dataset_without_episodes(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": [f"s{i}" for i in range(STATE_DIM)]},
+        "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": ["a0", "a1"]},
+    }
+    LeRobotDataset.create("local/empty", 10, features=features, root=tmp_path / "empty", use_videos=False).finalize()
+    meta = LeRobotDatasetMetadata("local/empty", root=tmp_path / "empty")
     with pytest.raises(ValueError, match="no episodes"):
-        VpwemPolicy(tiny_config(), dataset_meta=EmptyMeta())
+        VpwemPolicy(tiny_config(), dataset_meta=meta)
 
 
 def test_error_on_config_without_inputs():

@@ -3,6 +3,7 @@
 Condition tokens are ``[diffusion step, episodic memory x M, working memory x L]`` (M = 0 without episodic
 memory). Action tokens a_{t-L+1} .. a_{t+H-1} attend causally to each other and, through cross-attention,
 to the step and memory tokens always and to working-memory frame j only if it is not newer than the action.
+The condition-token interface (``MemoryConditionedDenoiser``) is shared with ``mamba_denoiser``.
 """
 
 from __future__ import annotations
@@ -24,7 +25,31 @@ def condition_visibility_mask(n_action_tokens: int, n_memory_tokens: int, n_obs_
     return torch.cat([always_visible, obs_hidden], dim=1)
 
 
-class CausalTransformerDenoiser(nn.Module):
+class MemoryConditionedDenoiser(nn.Module):
+    """The interface every noise predictor shares, and the one way they all read memory.
+
+    ``encode_condition`` runs once per decision; ``forward(noisy_actions, steps, condition)`` once per
+    denoising step. Subclasses call ``_build_condition_inputs`` where they create their layers.
+    """
+
+    def _build_condition_inputs(self, dim: int, n_memory_tokens: int) -> None:
+        self.memory_in = nn.Linear(dim, dim) if n_memory_tokens > 0 else None
+        self.obs_in = nn.Linear(dim, dim)
+
+    def encode_condition(self, working: Tensor, episodic: Tensor | None) -> Tensor:
+        """Step-independent condition tokens, computed once per decision.
+
+        working (B, L, D); episodic (B, M, D) or None without episodic memory. Returns (B, M + L, D).
+        """
+        tokens = [self.obs_in(working)]
+        if self.memory_in is not None:
+            if episodic is None:
+                raise ValueError("This denoiser was built with episodic memory; pass the memory tokens.")
+            tokens.insert(0, self.memory_in(episodic))
+        return torch.cat(tokens, dim=1)
+
+
+class CausalTransformerDenoiser(MemoryConditionedDenoiser):
     def __init__(
         self,
         action_dim: int,
@@ -42,8 +67,7 @@ class CausalTransformerDenoiser(nn.Module):
         self.action_in = nn.Linear(action_dim, dim)
         self.action_pos = nn.Parameter(torch.zeros(1, n_action_tokens, dim))
         self.step_embedding = DiffusionSinusoidalPosEmb(dim)
-        self.memory_in = nn.Linear(dim, dim) if n_memory_tokens > 0 else None
-        self.obs_in = nn.Linear(dim, dim)
+        self._build_condition_inputs(dim, n_memory_tokens)
         self.cond_pos = nn.Parameter(torch.zeros(1, 1 + n_memory_tokens + n_obs_tokens, dim))
         self.cond_mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim))
         self.embed_dropout = nn.Dropout(dropout)
@@ -62,18 +86,6 @@ class CausalTransformerDenoiser(nn.Module):
         self.apply(_init_weights)
         nn.init.normal_(self.action_pos, std=0.02)
         nn.init.normal_(self.cond_pos, std=0.02)
-
-    def encode_condition(self, working: Tensor, episodic: Tensor | None) -> Tensor:
-        """Step-independent condition tokens, computed once per decision.
-
-        working (B, L, D); episodic (B, M, D) or None without episodic memory. Returns (B, M + L, D).
-        """
-        tokens = [self.obs_in(working)]
-        if self.memory_in is not None:
-            if episodic is None:
-                raise ValueError("This denoiser was built with episodic memory; pass the memory tokens.")
-            tokens.insert(0, self.memory_in(episodic))
-        return torch.cat(tokens, dim=1)
 
     def forward(self, noisy_actions: Tensor, steps: Tensor, condition: Tensor) -> Tensor:
         """noisy_actions (B, T_a, A); steps (B,) diffusion steps; condition (B, M + L, D). Returns (B, T_a, A)."""

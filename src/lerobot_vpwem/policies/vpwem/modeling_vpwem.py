@@ -20,7 +20,7 @@ from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
 
 from lerobot_vpwem.nn.compressor import CompressorState, ContextualMemoryCompressor
-from lerobot_vpwem.nn.denoiser import CausalTransformerDenoiser
+from lerobot_vpwem.nn.denoiser import CausalTransformerDenoiser, MemoryConditionedDenoiser
 from lerobot_vpwem.nn.ema import ExponentialMovingAverage
 from lerobot_vpwem.nn.encoder import ObservationEncoder
 from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig
@@ -52,7 +52,11 @@ class VpwemModel(nn.Module):
             if config.use_episodic_memory
             else None
         )
-        self.denoiser = CausalTransformerDenoiser(
+        self.denoiser = self.make_denoiser(config)
+
+    def make_denoiser(self, config: VpwemConfig) -> MemoryConditionedDenoiser:
+        """The noise predictor; the one part a policy variant swaps (e.g. MaIL's Mamba in ``mail_vpwem``)."""
+        return CausalTransformerDenoiser(
             action_dim=config.action_feature.shape[0],
             n_action_tokens=config.n_action_tokens,
             n_obs_tokens=config.n_obs_steps,
@@ -90,13 +94,14 @@ def make_noise_scheduler(config: VpwemConfig) -> DDPMScheduler | DDIMScheduler:
 class VpwemPolicy(PreTrainedPolicy):
     config_class = VpwemConfig
     name = "vpwem"
+    model_class: type[VpwemModel] = VpwemModel  # subclasses swap the networks, keep the rest
 
     def __init__(self, config: VpwemConfig, dataset_stats=None, dataset_meta=None, **kwargs):
         super().__init__(config)
         config.validate_features()
         check_dataset_meta(dataset_meta)
         self.config = config
-        self.model = VpwemModel(config)
+        self.model = self.model_class(config)
         self.ema = ExponentialMovingAverage(self.model, config.ema_decay, config.ema_warmup) if config.use_ema else None
         self.noise_scheduler = make_noise_scheduler(config)
         # Training samples locate themselves in their episode from `timestamp * fps` (LeRobot's processors
