@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 import gymnasium as gym
-from datasets.utils import logging as datasets_logging
+import datasets
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.factory import make_env_config
@@ -89,8 +89,8 @@ def collect_dataset(
         use_videos=video,
     )
     # save_episode() shows a `datasets` progress bar per episode; ours already counts episodes.
-    bars_were_on = datasets_logging.is_progress_bar_enabled()
-    datasets_logging.disable_progress_bars()
+    bars_were_on = not datasets.are_progress_bars_disabled()
+    datasets.disable_progress_bars()
     try:
         successes = 0
         bar = tqdm(range(n_episodes), desc=f"collecting {env_name}", unit="ep", disable=not progress)
@@ -110,7 +110,7 @@ def collect_dataset(
         dataset.finalize()
     finally:
         if bars_were_on:
-            datasets_logging.enable_progress_bars()
+            datasets.enable_progress_bars()
     env.close()
     return Path(dataset.root), successes / n_episodes
 
