@@ -1,7 +1,13 @@
 #!/usr/bin/env bash
-# Set up (or reuse) the venv, then run the whole test suite offline. Extra args go to pytest.
+# Set up (or reuse) the venv and the MIKASA/Vulkan extras, then run the whole test suite offline.
+# Extra args go to pytest.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY="$(bash scripts/setup.sh | tail -n 1)"
+# The MIKASA tests need ManiSkill + a Vulkan driver. If this machine cannot get them (no root for apt, no
+# mirror), those tests skip with the reason; everything else still runs.
+if ! bash scripts/install_mikasa.sh "$(dirname "$(dirname "$PY")")"; then
+  echo "WARNING: scripts/install_mikasa.sh failed; the MIKASA tests will be skipped." >&2
+fi
 export HF_HUB_OFFLINE=1 WANDB_MODE=disabled
 exec "$PY" -m pytest tests -q "$@"

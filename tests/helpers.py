@@ -141,3 +141,16 @@ def cli_eval(tmp_path: Path, checkpoint: Path, *extra: str) -> dict:
         tmp_path,
     )
     return json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+
+
+def rollout(env, policy, seed, options=None):
+    """Observations (including the final one) and infos of one episode of ``policy(env) -> action``."""
+    obs, info = env.reset(seed=seed, options=options)
+    observations, infos = [obs], [info]
+    done = False
+    while not done:
+        obs, _, terminated, truncated, info = env.step(policy(env))
+        observations.append(obs)
+        infos.append(info)
+        done = terminated or truncated
+    return observations, infos

@@ -20,6 +20,8 @@ from lerobot_vpwem.envs.experts import DEFAULT_NOISE, NoisyExpert  # noqa: E402
 from lerobot_vpwem.envs.reacher_expert import joint_pd, reacher_memory_expert, two_link_ik  # noqa: E402
 from lerobot_vpwem.envs.reacher_memory import ReacherMemory  # noqa: E402
 
+from helpers import rollout  # noqa: E402
+
 
 @pytest.fixture(scope="module")
 def reacher():
@@ -39,19 +41,6 @@ def reacher_pixels():
         pytest.skip(f"MuJoCo offscreen rendering unavailable (MUJOCO_GL={os.environ['MUJOCO_GL']}): {exc!r}")
     yield env
     env.close()
-
-
-def rollout(env, policy, seed, options=None):
-    """Observations (including the final one) and infos of one episode."""
-    obs, info = env.reset(seed=seed, options=options)
-    observations, infos = [obs], [info]
-    done = False
-    while not done:
-        obs, _, terminated, truncated, info = env.step(policy(env))
-        observations.append(obs)
-        infos.append(info)
-        done = terminated or truncated
-    return observations, infos
 
 
 def check_obs(env, obs):

@@ -153,16 +153,6 @@ def test_backend_mamba_ssm_when_importable(fake_mamba_ssm):
         model(torch.randn(1, 9, ACTION_DIM), torch.tensor([1]), torch.randn(1, 4, 16))
 
 
-def test_select_action_queue_and_reset():
-    policy = mail_policy(n_action_steps=4, chunk_size=6).eval()
-    actions = [policy.select_action(frame()) for _ in range(9)]
-    assert all(a.shape == (2, ACTION_DIM) for a in actions)
-    assert int(policy._memory.step[0]) == 8
-    assert policy.predict_action_chunk(frame()).shape == (2, 4, ACTION_DIM)
-    policy.reset()
-    assert policy._memory is None and len(policy._action_queue) == 0
-
-
 def test_save_load_round_trip_gives_identical_actions(tmp_path):
     policy = mail_policy()
     loss, _ = policy(train_batch(policy))

@@ -5,6 +5,7 @@ import torch
 
 from lerobot_vpwem.nn.denoiser import condition_visibility_mask
 from lerobot_vpwem.nn.ema import ExponentialMovingAverage
+from lerobot_vpwem.policies.mail_vpwem.modeling_mail_vpwem import MailVpwemPolicy
 from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy
 
 from helpers import ACTION_DIM, STATE_DIM, frame, tiny_config, tiny_policy, train_batch
@@ -92,8 +93,11 @@ def test_ema_decay_warms_up_to_its_cap():
     assert ExponentialMovingAverage(torch.nn.Linear(2, 2), 0.999, warmup=False).current_decay() == 0.999
 
 
-def test_select_action_queue_and_reset():
-    policy = tiny_policy(n_action_steps=4, chunk_size=6).eval()
+@pytest.mark.parametrize(
+    "policy_cls,extra", [(VpwemPolicy, {}), (MailVpwemPolicy, {"mamba_layers": 2})], ids=["vpwem", "mail_vpwem"]
+)
+def test_select_action_queue_and_reset(policy_cls, extra):
+    policy = tiny_policy(policy_cls=policy_cls, n_action_steps=4, chunk_size=6, **extra).eval()
     actions = [policy.select_action(frame()) for _ in range(9)]
     assert all(a.shape == (2, ACTION_DIM) for a in actions)
     assert int(policy._memory.step[0]) == 8

@@ -1,14 +1,17 @@
-"""Memory tasks shipped as LeRobot env plugins: ``cue_recall`` (pure numpy) and ``reacher_memory`` (MuJoCo).
+"""Memory tasks shipped as LeRobot env plugins: ``cue_recall`` (pure numpy), ``reacher_memory`` (MuJoCo)
+and ``mikasa`` (MIKASA-Robo on ManiSkill3; installed by ``scripts/install_mikasa.sh``).
 
-Importing this package registers the gym ids ``gym_cue_recall/CueRecall-v0`` and
-``gym_reacher_memory/ReacherMemory-v0`` (the ids LeRobot's ``EnvConfig.create_envs`` derives from
-``--env.type`` and ``--env.task``) and the matching ``EnvConfig`` types. It stays cheap: the env
-classes, and MuJoCo, are only imported when gym makes an env.
+Importing this package registers the gym ids ``gym_cue_recall/CueRecall-v0``,
+``gym_reacher_memory/ReacherMemory-v0`` and ``gym_mikasa/<task>`` for each task in
+``mikasa.TASKS`` (the ids LeRobot's ``EnvConfig.create_envs`` derives from ``--env.type`` and
+``--env.task``) and the matching ``EnvConfig`` types. It stays cheap: the env classes, MuJoCo and
+ManiSkill are only imported when gym makes an env.
 """
 
 from gymnasium.envs.registration import register, registry
 
-from lerobot_vpwem.envs.configs import CueRecallEnv, ReacherMemoryEnv
+from lerobot_vpwem.envs import mikasa
+from lerobot_vpwem.envs.configs import CueRecallEnv, MikasaEnv, ReacherMemoryEnv
 
 _GYM_IDS = {
     "gym_cue_recall/CueRecall-v0": ("lerobot_vpwem.envs.cue_recall:CueRecall", CueRecallEnv().episode_length),
@@ -22,4 +25,13 @@ for _gym_id, (_entry_point, _steps) in _GYM_IDS.items():
     if _gym_id not in registry:
         register(id=_gym_id, entry_point=_entry_point, max_episode_steps=_steps)
 
-__all__ = ["CueRecallEnv", "ReacherMemoryEnv"]
+for _task in mikasa.TASKS:
+    if f"gym_mikasa/{_task}" not in registry:
+        register(
+            id=f"gym_mikasa/{_task}",
+            entry_point="lerobot_vpwem.envs.mikasa:MikasaRememberColor",
+            max_episode_steps=mikasa.resolve_phases(_task)[2],
+            kwargs={"task": _task},
+        )
+
+__all__ = ["CueRecallEnv", "MikasaEnv", "ReacherMemoryEnv"]

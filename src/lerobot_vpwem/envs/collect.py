@@ -7,6 +7,8 @@ is kept (failures included); the expert's success rate is reported so a broken e
 Example::
 
     lerobot-vpwem-collect --env reacher_memory --episodes 100 --root data/reacher_memory
+    lerobot-vpwem-collect --env mikasa --task RememberColor3-VLA-v0 --cue-steps 3 --empty-steps 30 \
+        --episodes 100 --root data/mikasa_gap30
 """
 
 from __future__ import annotations
@@ -45,6 +47,12 @@ def dataset_features(cfg: EnvConfig, env: gym.Env, video: bool) -> dict[str, dic
             "names": list(e.action_names),
         },
     }
+    if "environment_state" in cfg.features:
+        features[cfg.features_map["environment_state"]] = {
+            "dtype": "float32",
+            "shape": tuple(cfg.features["environment_state"].shape),
+            "names": list(e.env_state_names),
+        }
     if "pixels" in cfg.features:
         features[cfg.features_map["pixels"]] = {
             "dtype": "video" if video else "image",
@@ -121,8 +129,10 @@ def _config_fields(env_name: str) -> set[str]:
 
 # CLI flag -> EnvConfig field, for the task knobs; each applies only to envs whose config has the field.
 _KNOBS = {
+    "task": str,
     "episode_length": int,
     "cue_steps": int,
+    "empty_steps": int,
     "go_step": int,
     "n_choices": int,
     "n_targets": int,

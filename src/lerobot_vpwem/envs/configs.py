@@ -1,4 +1,4 @@
-"""LeRobot ``EnvConfig`` types for the bundled memory tasks (``--env.type=cue_recall|reacher_memory``).
+"""LeRobot ``EnvConfig`` types for the bundled memory tasks (``--env.type=cue_recall|reacher_memory|mikasa``).
 
 LeRobot builds the env as ``gym.make(f"gym_{type}/{task}", **gym_kwargs)``, so every task knob is a
 config field forwarded through ``gym_kwargs``; ``features`` are derived from the knobs in
@@ -11,9 +11,9 @@ from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
-from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGE, OBS_STATE
 
-from lerobot_vpwem.envs import cue_recall, reacher_memory
+from lerobot_vpwem.envs import cue_recall, mikasa, reacher_memory
 
 
 def _features_map() -> dict[str, str]:
@@ -102,6 +102,67 @@ class ReacherMemoryEnv(EnvConfig):
             "episode_length": self.episode_length,
             "success_threshold": self.success_threshold,
             "obs_type": self.obs_type,
+            "render_mode": self.render_mode,
+            "observation_height": self.observation_height,
+            "observation_width": self.observation_width,
+            "max_episode_steps": self.episode_length,
+        }
+
+
+def _mikasa_features_map() -> dict[str, str]:
+    return {**_features_map(), "environment_state": OBS_ENV_STATE}
+
+
+@EnvConfig.register_subclass("mikasa")
+@dataclass
+class MikasaEnv(EnvConfig):
+    """MIKASA-Robo ``RememberColor*-VLA-v0`` on ManiSkill3 (CPU physics); see ``envs/mikasa.py``.
+
+    ``cue_steps`` / ``empty_steps`` fix the phase lengths (default: the task's random ranges);
+    ``episode_length`` defaults to the task's (25 or 600), or to cue + gap + 20 with custom phases.
+    ``agent_pos`` mode gives proprio (``observation.state``) and the non-privileged cube features
+    (``observation.environment_state``); ``pixels_agent_pos`` gives the base camera and proprio.
+    Needs ``scripts/install_mikasa.sh`` (mani-skill, mikasa-robo-suite and a Vulkan driver).
+    """
+
+    task: str | None = "RememberColor3-VLA-v0"
+    fps: int = mikasa.FPS
+    episode_length: int | None = None
+    cue_steps: int | None = None
+    empty_steps: int | None = None
+    obs_type: str = "agent_pos"
+    render_mode: str = "rgb_array"
+    observation_height: int = 128
+    observation_width: int = 128
+    features_map: dict[str, str] = field(default_factory=_mikasa_features_map)
+
+    def __post_init__(self):
+        if self.obs_type not in mikasa.OBS_TYPES:
+            raise ValueError(f"obs_type must be one of {mikasa.OBS_TYPES}, got {self.obs_type!r}")
+        n_colours, _ = mikasa.parse_task(self.task)  # refuses the broken RL RememberColor*-v0
+        _, _, self.episode_length = mikasa.resolve_phases(
+            self.task, self.cue_steps, self.empty_steps, self.episode_length
+        )
+        self.features = _features(
+            len(mikasa.PROPRIO_NAMES),
+            len(mikasa.ACTION_NAMES),
+            self.obs_type,
+            self.observation_height,
+            self.observation_width,
+        )
+        if self.obs_type == "agent_pos":
+            self.features["environment_state"] = PolicyFeature(
+                type=FeatureType.ENV, shape=(len(mikasa.env_state_names(n_colours)),)
+            )
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            "task": self.task,
+            "obs_type": self.obs_type,
+            "cue_steps": self.cue_steps,
+            "empty_steps": self.empty_steps,
+            "episode_length": self.episode_length,
             "render_mode": self.render_mode,
             "observation_height": self.observation_height,
             "observation_width": self.observation_width,
