@@ -7,7 +7,7 @@ config field forwarded through ``gym_kwargs``; ``features`` are derived from the
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
@@ -33,9 +33,19 @@ def _features(
     return features
 
 
+class _TaskKnobsEnv(EnvConfig):
+    """Forwards every task knob (each field a subclass adds to ``EnvConfig``) to the gym env's constructor."""
+
+    @property
+    def gym_kwargs(self) -> dict:
+        inherited = {f.name for f in fields(EnvConfig)}
+        knobs = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in inherited}
+        return {**knobs, "max_episode_steps": self.episode_length}
+
+
 @EnvConfig.register_subclass("cue_recall")
 @dataclass
-class CueRecallEnv(EnvConfig):
+class CueRecallEnv(_TaskKnobsEnv):
     task: str | None = "CueRecall-v0"
     fps: int = cue_recall.FPS
     episode_length: int = 20
@@ -54,25 +64,11 @@ class CueRecallEnv(EnvConfig):
             self.n_choices + 2, 1, self.obs_type, self.observation_height, self.observation_width
         )
 
-    @property
-    def gym_kwargs(self) -> dict:
-        return {
-            "n_choices": self.n_choices,
-            "cue_steps": self.cue_steps,
-            "go_step": self.go_step,
-            "episode_length": self.episode_length,
-            "success_threshold": self.success_threshold,
-            "obs_type": self.obs_type,
-            "render_mode": self.render_mode,
-            "observation_height": self.observation_height,
-            "observation_width": self.observation_width,
-            "max_episode_steps": self.episode_length,
-        }
 
 
 @EnvConfig.register_subclass("reacher_memory")
 @dataclass
-class ReacherMemoryEnv(EnvConfig):
+class ReacherMemoryEnv(_TaskKnobsEnv):
     task: str | None = "ReacherMemory-v0"
     fps: int = reacher_memory.FPS
     episode_length: int = 50
@@ -92,21 +88,6 @@ class ReacherMemoryEnv(EnvConfig):
             len(reacher_memory.STATE_NAMES), 2, self.obs_type, self.observation_height, self.observation_width
         )
 
-    @property
-    def gym_kwargs(self) -> dict:
-        return {
-            "n_targets": self.n_targets,
-            "target_radius": self.target_radius,
-            "cue_steps": self.cue_steps,
-            "go_step": self.go_step,
-            "episode_length": self.episode_length,
-            "success_threshold": self.success_threshold,
-            "obs_type": self.obs_type,
-            "render_mode": self.render_mode,
-            "observation_height": self.observation_height,
-            "observation_width": self.observation_width,
-            "max_episode_steps": self.episode_length,
-        }
 
 
 def _mikasa_features_map() -> dict[str, str]:
@@ -115,7 +96,7 @@ def _mikasa_features_map() -> dict[str, str]:
 
 @EnvConfig.register_subclass("mikasa")
 @dataclass
-class MikasaEnv(EnvConfig):
+class MikasaEnv(_TaskKnobsEnv):
     """MIKASA-Robo ``RememberColor*-VLA-v0`` on ManiSkill3 (CPU physics); see ``envs/mikasa.py``.
 
     ``cue_steps`` / ``empty_steps`` fix the phase lengths (default: the task's random ranges);
@@ -157,14 +138,4 @@ class MikasaEnv(EnvConfig):
 
     @property
     def gym_kwargs(self) -> dict:
-        return {
-            "task": self.task,
-            "obs_type": self.obs_type,
-            "cue_steps": self.cue_steps,
-            "empty_steps": self.empty_steps,
-            "episode_length": self.episode_length,
-            "render_mode": self.render_mode,
-            "observation_height": self.observation_height,
-            "observation_width": self.observation_width,
-            "max_episode_steps": self.episode_length,
-        }
+        return {"task": self.task, **super().gym_kwargs}
