@@ -228,3 +228,41 @@ def test_error_on_config_without_inputs():
     config.input_features = {}
     with pytest.raises(ValueError, match="at least one input"):
         config.validate_features()
+
+
+def test_loss_includes_the_past_action_tokens():
+    """PTP: a_{t-L+1}..a_{t-1} are predicted and scored like the future ones (sample prediction: the targets
+    are the actions themselves, so shifting the past ones must raise the loss)."""
+    policy = tiny_policy(memory_dropout=0.0, n_obs_steps=3, prediction_type="sample")
+    batch = train_batch(policy)
+    torch.manual_seed(0)
+    reference, _ = policy(batch)
+    batch["action"][:, :2] += 100.0
+    torch.manual_seed(0)
+    assert policy(batch)[0] > reference + 1.0
+
+
+def test_ptp_selection_executes_the_sample_that_agrees_with_the_executed_past():
+    policy = tiny_policy(n_obs_steps=3, ptp_num_samples=3).eval()
+    for _ in range(5):
+        policy._observe(frame(2))
+    executed = torch.randn(2, 2, ACTION_DIM)
+    policy._executed = executed
+    samples = torch.randn(2, 3, policy.config.n_action_tokens, ACTION_DIM)
+    samples[0, 2, :2] = executed[0]  # row 0: sample 2 agrees; row 1: sample 1 agrees
+    samples[1, 1, :2] = executed[1]
+    chosen = policy._select_by_past_actions(samples)
+    torch.testing.assert_close(chosen[0], samples[0, 2])
+    torch.testing.assert_close(chosen[1], samples[1, 1])
+    policy.reset()
+    policy._observe(frame(2))  # episode start: nothing executed yet -> sample 0
+    torch.testing.assert_close(policy._select_by_past_actions(samples), samples[:, 0])
+
+
+def test_ptp_select_action_remembers_what_it_returned():
+    policy = tiny_policy(n_obs_steps=3, ptp_num_samples=4, n_action_steps=2, chunk_size=4).eval()
+    returned = [policy.select_action(frame(2)) for _ in range(5)]
+    assert all(a.shape == (2, ACTION_DIM) for a in returned)
+    torch.testing.assert_close(policy._executed, torch.stack(returned[-2:], dim=1))
+    with pytest.raises(ValueError, match="n_obs_steps"):
+        tiny_config(n_obs_steps=1, ptp_num_samples=2)

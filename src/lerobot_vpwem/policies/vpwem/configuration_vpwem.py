@@ -77,6 +77,13 @@ class VpwemConfig(PreTrainedConfig):
     denoiser_dropout: float = 0.1
     denoiser_attn_dropout: float = 0.3
 
+    # --- Past-token prediction (DP-PTP, Torne et al.) ----------------------------------------------
+    # Every predicted sequence starts with the L-1 past actions a_{t-L+1}..a_{t-1}, and they are in the loss
+    # (PTP); with a long window and no episodic memory this is the DP-PTP baseline.
+    # Test-time self-verification: draw this many chunks per decision and execute the one whose predicted past
+    # actions best match the actions select_action actually returned (1 = off; needs n_obs_steps >= 2).
+    ptp_num_samples: int = 1
+
     # --- Diffusion --------------------------------------------------------------------------------
     noise_scheduler_type: str = "DDPM"
     num_train_timesteps: int = 50
@@ -129,6 +136,11 @@ class VpwemConfig(PreTrainedConfig):
         )
         _require(self.subsample_ratio >= 1, f"`subsample_ratio` must be >= 1, got {self.subsample_ratio}.")
         _require(self.cache_size >= 1, f"`cache_size` must be >= 1, got {self.cache_size}.")
+        _require(self.ptp_num_samples >= 1, f"`ptp_num_samples` must be >= 1, got {self.ptp_num_samples}.")
+        _require(
+            self.ptp_num_samples == 1 or self.n_obs_steps >= 2,
+            "`ptp_num_samples` > 1 scores samples by their past actions, which needs `n_obs_steps` >= 2.",
+        )
         _require(self.compressor_layers >= 1, "`compressor_layers` must be >= 1.")
         _require(self.n_memory_tokens >= 1, "`n_memory_tokens` must be >= 1.")
         _choice("summary_cache_mode", self.summary_cache_mode, SUMMARY_CACHE_MODES)

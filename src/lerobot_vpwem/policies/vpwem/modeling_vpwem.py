@@ -121,6 +121,7 @@ class VpwemPolicy(PreTrainedPolicy):
     def reset(self) -> None:
         self._memory: InferenceMemory | None = None
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+        self._executed: Tensor | None = None  # (B, L-1, A) last actions returned, oldest first (PTP scoring)
 
     @property
     def inference_model(self) -> VpwemModel:
@@ -215,6 +216,7 @@ class VpwemPolicy(PreTrainedPolicy):
         return F.mse_loss(prediction, target, reduction="none")
 
     def _loss_weight(self, batch: dict[str, Tensor], loss: Tensor) -> Tensor:
+        """(B, T_a, A): 0 for padded action tokens (past the episode end, or before its start), if masked."""
         if self.config.do_mask_loss_for_padding and "action_is_pad" in batch:
             return (~batch["action_is_pad"]).unsqueeze(-1).expand_as(loss).to(loss.dtype)
         return torch.ones_like(loss)
@@ -229,14 +231,27 @@ class VpwemPolicy(PreTrainedPolicy):
         else:
             chunk = self.predict_action_chunk(batch)  # (B, n_action_steps, A)
             self._action_queue.extend(chunk.transpose(0, 1))
-        return self._action_queue.popleft()
+        action = self._action_queue.popleft()
+        self._remember_executed(action)
+        return action
+
+    def _remember_executed(self, action: Tensor) -> None:
+        n_past = self.config.n_obs_steps - 1
+        if n_past == 0:
+            return
+        if self._executed is None:
+            self._executed = action.new_zeros(action.shape[0], n_past, action.shape[1])
+        self._executed = torch.cat([self._executed[:, 1:], action[:, None]], dim=1)
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """The three steps of a decision: encode the new frame and update the caches, compress, denoise.
         Returns the next ``n_action_steps`` actions (B, n_action_steps, A)."""
         self._observe(batch)
-        actions = self._denoise()  # (B, T_a, A)
+        n_samples = self.config.ptp_num_samples
+        actions = self._denoise(n_samples)  # (B * n, T_a, A)
+        if n_samples > 1:
+            actions = self._select_by_past_actions(actions.unflatten(0, (-1, n_samples)))
         first = self.config.n_obs_steps - 1
         return actions[:, first : first + self.config.n_action_steps]
 
@@ -270,11 +285,26 @@ class VpwemPolicy(PreTrainedPolicy):
         window = torch.cat([memory.window[:, 1:], embedding[:, None]], dim=1)
         self._memory = InferenceMemory(step=step, window=window, compressor=compressor)
 
-    def _denoise(self) -> Tensor:
+    def _select_by_past_actions(self, samples: Tensor) -> Tensor:
+        """samples (B, n, T_a, A) -> (B, T_a, A): per row, the sample whose predicted past actions are closest
+        (MSE over the past steps that exist) to the actions select_action returned. Rows with no executed
+        action yet keep sample 0."""
+        n_past = self.config.n_obs_steps - 1
+        executed = self._executed
+        if executed is None or executed.shape[0] != samples.shape[0]:
+            return samples[:, 0]
+        past_step = self._memory.step[:, None] - n_past + torch.arange(n_past, device=samples.device)  # (B, L-1)
+        valid = (past_step >= 0).to(samples.dtype)[:, None, :, None]  # (B, 1, L-1, 1)
+        error = ((samples[:, :, :n_past] - executed[:, None]) ** 2 * valid).sum(dim=(2, 3))  # (B, n)
+        best = error.argmin(dim=1)  # ties (no valid past) pick sample 0
+        return samples[torch.arange(samples.shape[0], device=samples.device), best]
+
+    def _denoise(self, n_samples: int = 1) -> Tensor:
+        """Reverse diffusion for every row of the current memory, ``n_samples`` chunks per row (row-major)."""
         model, memory = self.inference_model, self._memory
         episodic = memory.compressor.memory if memory.compressor is not None else None
-        condition = model.denoiser.encode_condition(memory.window, episodic)
-        batch_size = memory.window.shape[0]
+        condition = model.denoiser.encode_condition(memory.window, episodic).repeat_interleave(n_samples, dim=0)
+        batch_size = condition.shape[0]
         sample = torch.randn(
             batch_size, self.config.n_action_tokens, self.config.action_feature.shape[0],
             device=condition.device, dtype=condition.dtype,
