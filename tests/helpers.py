@@ -154,3 +154,13 @@ def rollout(env, policy, seed, options=None):
         infos.append(info)
         done = terminated or truncated
     return observations, infos
+
+
+def assert_same_actions(first: VpwemPolicy, second: VpwemPolicy, observations: list[dict]) -> None:
+    """Both policies, run from reset with the same sampling noise, return bit-identical actions."""
+    outputs = []
+    for policy in (first, second):
+        policy.eval().reset()
+        torch.manual_seed(5)
+        outputs.append(torch.stack([policy.select_action(o) for o in observations]))
+    torch.testing.assert_close(outputs[0], outputs[1], rtol=0, atol=0)

@@ -16,7 +16,7 @@ from lerobot_vpwem.nn.mamba_denoiser import MambaDenoiser
 from lerobot_vpwem.policies.mail_vpwem.configuration_mail_vpwem import MailVpwemConfig
 from lerobot_vpwem.policies.mail_vpwem.modeling_mail_vpwem import MailVpwemPolicy
 
-from helpers import ACTION_DIM, cli_eval, cli_train, frame, tiny_config, tiny_policy, train_batch
+from helpers import ACTION_DIM, assert_same_actions, cli_eval, cli_train, frame, tiny_config, tiny_policy, train_batch
 
 TINY_MAMBA = dict(mamba_layers=2, mamba_d_state=4)
 
@@ -162,15 +162,8 @@ def test_save_load_round_trip_gives_identical_actions(tmp_path):
     assert json.loads((tmp_path / "config.json").read_text())["type"] == "mail_vpwem"
     loaded = MailVpwemPolicy.from_pretrained(tmp_path)
     assert loaded.config.mamba_layers == 2 and int(loaded.ema.num_updates) == 1
-    policy.eval()
     torch.manual_seed(0)
-    observations = [frame() for _ in range(12)]
-    outputs = []
-    for p in (policy, loaded):
-        p.reset()
-        torch.manual_seed(5)
-        outputs.append(torch.stack([p.select_action(o) for o in observations]))
-    torch.testing.assert_close(outputs[0], outputs[1], rtol=0, atol=0)
+    assert_same_actions(policy, loaded, [frame() for _ in range(12)])
 
 
 def test_train_and_eval_through_the_cli(tmp_path):

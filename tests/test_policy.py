@@ -8,7 +8,7 @@ from lerobot_vpwem.nn.ema import ExponentialMovingAverage
 from lerobot_vpwem.policies.mail_vpwem.modeling_mail_vpwem import MailVpwemPolicy
 from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy
 
-from helpers import ACTION_DIM, STATE_DIM, frame, tiny_config, tiny_policy, train_batch
+from helpers import ACTION_DIM, STATE_DIM, assert_same_actions, frame, tiny_config, tiny_policy, train_batch
 
 
 def test_condition_mask_hides_future_frames_only():
@@ -153,15 +153,8 @@ def test_save_load_round_trip_gives_identical_actions(tmp_path):
     loaded = VpwemPolicy.from_pretrained(tmp_path)
     assert loaded.config.summary_cache_mode == policy.config.summary_cache_mode
     assert int(loaded.ema.num_updates) == 1
-    policy.eval()
     torch.manual_seed(0)
-    observations = [frame(images=True) for _ in range(12)]
-    outputs = []
-    for p in (policy, loaded):
-        p.reset()
-        torch.manual_seed(5)
-        outputs.append(torch.stack([p.select_action(o) for o in observations]))
-    torch.testing.assert_close(outputs[0], outputs[1], rtol=0, atol=0)
+    assert_same_actions(policy, loaded, [frame(images=True) for _ in range(12)])
 
 
 def test_config_rejects_bad_values():

@@ -14,6 +14,7 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGE, OBS_STATE
 
 from lerobot_vpwem.envs import cue_recall, mikasa, reacher_memory
+from lerobot_vpwem.envs.task_args import check_obs_type
 
 
 def _features_map() -> dict[str, str]:
@@ -118,8 +119,7 @@ class MikasaEnv(_TaskKnobsEnv):
     features_map: dict[str, str] = field(default_factory=_mikasa_features_map)
 
     def __post_init__(self):
-        if self.obs_type not in mikasa.OBS_TYPES:
-            raise ValueError(f"obs_type must be one of {mikasa.OBS_TYPES}, got {self.obs_type!r}")
+        check_obs_type(self.obs_type)
         n_colours, _ = mikasa.parse_task(self.task)  # refuses the broken RL RememberColor*-v0
         _, _, self.episode_length = mikasa.resolve_phases(
             self.task, self.cue_steps, self.empty_steps, self.episode_length

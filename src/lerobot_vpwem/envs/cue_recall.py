@@ -14,7 +14,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-OBS_TYPES = ("agent_pos", "pixels_agent_pos")
+from lerobot_vpwem.envs.task_args import check_cue_then_go, check_obs_type
+
 FPS = 10
 
 
@@ -51,12 +52,8 @@ class CueRecall(gym.Env):
         observation_height: int = 32,
         observation_width: int = 32,
     ):
-        if obs_type not in OBS_TYPES:
-            raise ValueError(f"obs_type must be one of {OBS_TYPES}, got {obs_type!r}")
-        if not 0 < cue_steps <= go_step < episode_length:
-            raise ValueError("need 0 < cue_steps <= go_step < episode_length")
-        if n_choices < 2:
-            raise ValueError("n_choices must be >= 2")
+        check_obs_type(obs_type)
+        check_cue_then_go(cue_steps, go_step, episode_length, n_choices, "n_choices")
         self.n_choices = n_choices
         self.cue_steps = cue_steps
         self.go_step = go_step

@@ -48,7 +48,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-OBS_TYPES = ("agent_pos", "pixels_agent_pos")
+from lerobot_vpwem.envs.task_args import check_obs_type
+
 # ManiSkill's Panda tasks control at 20 Hz (sim at 100 Hz).
 FPS = 20
 # Steps after the cubes reappear for custom phase lengths; the expert rests on its cube within ~12.
@@ -193,8 +194,7 @@ class MikasaRememberColor(gym.Env):
         observation_height: int = 128,
         observation_width: int = 128,
     ):
-        if obs_type not in OBS_TYPES:
-            raise ValueError(f"obs_type must be one of {OBS_TYPES}, got {obs_type!r}")
+        check_obs_type(obs_type)
         self.n_colours, _ = parse_task(task)
         self.cue_range, self.empty_range, self.episode_length = resolve_phases(
             task, cue_steps, empty_steps, episode_length

@@ -17,7 +17,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-OBS_TYPES = ("agent_pos", "pixels_agent_pos")
+from lerobot_vpwem.envs.task_args import check_cue_then_go, check_obs_type
+
 # Reacher-v5 steps 2 MuJoCo frames of 0.01 s, i.e. dt = 0.02 s.
 FPS = 50
 STATE_NAMES = [
@@ -65,12 +66,8 @@ class ReacherMemory(gym.Env):
         observation_height: int = 64,
         observation_width: int = 64,
     ):
-        if obs_type not in OBS_TYPES:
-            raise ValueError(f"obs_type must be one of {OBS_TYPES}, got {obs_type!r}")
-        if not 0 < cue_steps <= go_step < episode_length:
-            raise ValueError("need 0 < cue_steps <= go_step < episode_length")
-        if n_targets < 2:
-            raise ValueError("n_targets must be >= 2")
+        check_obs_type(obs_type)
+        check_cue_then_go(cue_steps, go_step, episode_length, n_targets, "n_targets")
         self.n_targets = n_targets
         self.cue_steps = cue_steps
         self.go_step = go_step
