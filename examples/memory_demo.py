@@ -9,6 +9,7 @@
 Tasks (`--env`):
 - `cue_recall` (default, a few minutes on 2 CPU cores): the cue is visible in frames 0-1 only, and the
   pointer must move at frame 12 to the cued one of 3 targets; a memory-less policy is at chance (1/3).
+- `mikasa`: MIKASA-Robo RememberColor3-VLA-v0 on ManiSkill3 (needs `scripts/install_mikasa.sh`), state mode.
 - `reacher_memory`: MuJoCo Reacher-v5, the target (one of 3) is shown for the first 5 of 50 steps and the
   arm must reach it from step 15 on. It needs far more training than a CPU demo affords (see README).
 """
@@ -53,6 +54,21 @@ PRESETS = {
             "--policy.optimizer_lr=1e-3",
             "--policy.scheduler_warmup_steps=20",
             "--policy.ema_decay=0.99",
+        ],
+    },
+    "mikasa": {
+        "episodes": 100,
+        "steps": 1500,
+        "batch_size": 64,
+        "policy": [
+            "--policy.dim_model=128",
+            "--policy.denoiser_layers=4",
+            "--policy.max_history_frames=25",
+            "--policy.subsample_ratio=1",  # the cue can last a single step: push every frame
+            "--policy.cache_size=16",
+            "--policy.optimizer_lr=3e-4",
+            "--policy.scheduler_warmup_steps=100",
+            "--policy.ema_decay=0.995",
         ],
     },
     "reacher_memory": {
