@@ -11,11 +11,7 @@ from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemModel, VpwemPolicy
 class MailVpwemModel(VpwemModel):
     def make_denoiser(self, config: MailVpwemConfig) -> MambaDenoiser:
         return MambaDenoiser(
-            action_dim=config.action_feature.shape[0],
-            n_action_tokens=config.n_action_tokens,
-            n_obs_tokens=config.n_obs_steps,
-            n_memory_tokens=config.n_memory_tokens if config.use_episodic_memory else 0,
-            dim=config.dim_model,
+            **self.denoiser_layout(config),
             n_layers=config.mamba_layers,
             d_state=config.mamba_d_state,
             d_conv=config.mamba_d_conv,

@@ -54,14 +54,21 @@ class VpwemModel(nn.Module):
         )
         self.denoiser = self.make_denoiser(config)
 
-    def make_denoiser(self, config: VpwemConfig) -> MemoryConditionedDenoiser:
-        """The noise predictor; the one part a policy variant swaps (e.g. MaIL's Mamba in ``mail_vpwem``)."""
-        return CausalTransformerDenoiser(
+    @staticmethod
+    def denoiser_layout(config: VpwemConfig) -> dict:
+        """Token layout every denoiser shares: action size, action / working / episodic token counts, width."""
+        return dict(
             action_dim=config.action_feature.shape[0],
             n_action_tokens=config.n_action_tokens,
             n_obs_tokens=config.n_obs_steps,
             n_memory_tokens=config.n_memory_tokens if config.use_episodic_memory else 0,
             dim=config.dim_model,
+        )
+
+    def make_denoiser(self, config: VpwemConfig) -> MemoryConditionedDenoiser:
+        """The noise predictor; the one part a policy variant swaps (e.g. MaIL's Mamba in ``mail_vpwem``)."""
+        return CausalTransformerDenoiser(
+            **self.denoiser_layout(config),
             n_layers=config.denoiser_layers,
             heads=config.denoiser_heads,
             dropout=config.denoiser_dropout,
