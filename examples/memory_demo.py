@@ -9,19 +9,17 @@
 Tasks (`--env`):
 - `cue_recall` (default, a few minutes on 2 CPU cores): the cue is visible in frames 0-1 only, and the
   pointer must move at frame 12 to the cued one of 3 targets; a memory-less policy is at chance (1/3).
-- `mikasa`: MIKASA-Robo RememberColor3-VLA-v0 on ManiSkill3 (needs `scripts/install_mikasa.sh`), state mode.
 - `reacher_memory`: MuJoCo Reacher-v5, the target (one of 3) is shown for the first 5 of 50 steps and the
   arm must reach it from step 15 on. It needs far more training than a CPU demo affords (see README).
+
+MIKASA-Robo has its own benchmark with seeds and delay sweeps: `python benchmarks/mikasa_memory.py`.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -29,8 +27,8 @@ from pathlib import Path
 from tqdm import tqdm
 
 from lerobot_vpwem.envs.collect import collect_dataset
+from lerobot_vpwem.experiment import EVAL_SEED, lerobot_eval, lerobot_train, machine
 
-BIN = Path(sys.executable).parent
 VARIANTS = {
     "DP-VPWEM": [],
     "DP (memory off)": ["--policy.use_episodic_memory=false"],
@@ -54,21 +52,6 @@ PRESETS = {
             "--policy.optimizer_lr=1e-3",
             "--policy.scheduler_warmup_steps=20",
             "--policy.ema_decay=0.99",
-        ],
-    },
-    "mikasa": {
-        "episodes": 100,
-        "steps": 1500,
-        "batch_size": 64,
-        "policy": [
-            "--policy.dim_model=128",
-            "--policy.denoiser_layers=4",
-            "--policy.max_history_frames=25",
-            "--policy.subsample_ratio=1",  # the cue can last a single step: push every frame
-            "--policy.cache_size=16",
-            "--policy.optimizer_lr=3e-4",
-            "--policy.scheduler_warmup_steps=100",
-            "--policy.ema_decay=0.995",
         ],
     },
     "reacher_memory": {
@@ -106,66 +89,17 @@ def parse_args() -> argparse.Namespace:
     return args
 
 
-def run_logged(command: list[str], log: Path) -> None:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
-    with log.open("w") as handle:
-        result = subprocess.run(command, stdout=handle, stderr=subprocess.STDOUT, env=env)
-    if result.returncode != 0:
-        tail = "\n".join(log.read_text().splitlines()[-30:])
-        raise SystemExit(f"command failed ({result.returncode}): {' '.join(command)}\n{tail}\n(full log: {log})")
-
-
 def train_and_evaluate(name: str, flags: list[str], dataset: Path, args, progress: tqdm) -> dict:
     slug = name.split()[0].lower().replace("-", "_") + ("_off" if flags else "")
-    train_dir, eval_dir = args.out / f"train_{slug}", args.out / f"eval_{slug}"
-    shutil.rmtree(train_dir, ignore_errors=True)
-    shutil.rmtree(eval_dir, ignore_errors=True)
     progress.set_description(f"train {name}")
-    start = time.time()
-    run_logged(
-        [
-            str(BIN / "lerobot-train"),
-            "--policy.type=vpwem",
-            f"--dataset.repo_id=local/{args.env}",
-            f"--dataset.root={dataset}",
-            f"--output_dir={train_dir}",
-            f"--steps={args.steps}",
-            f"--batch_size={args.batch_size}",
-            f"--save_freq={args.steps}",
-            "--log_freq=100",
-            "--num_workers=1",  # one loader beside the trainer: 2 workers only fight it for the 2 cores
-            f"--seed={args.seed}",
-            "--policy.device=cpu",
-            *PRESETS[args.env]["policy"],
-            *flags,
-        ],
-        args.out / f"train_{slug}.log",
+    checkpoint, train_s = lerobot_train(
+        dataset, args.out / f"train_{slug}", args.steps, args.batch_size, args.seed, [*PRESETS[args.env]["policy"], *flags]
     )
-    train_s = time.time() - start
     progress.update(1)
     progress.set_description(f"eval {name}")
-    start = time.time()
-    run_logged(
-        [
-            str(BIN / "lerobot-eval"),
-            f"--policy.path={train_dir / 'checkpoints' / 'last' / 'pretrained_model'}",
-            f"--env.type={args.env}",
-            f"--eval.n_episodes={args.eval_episodes}",
-            "--eval.batch_size=10",
-            "--policy.device=cpu",
-            "--seed=10000",
-            f"--output_dir={eval_dir}",
-        ],
-        args.out / f"eval_{slug}.log",
-    )
+    result = lerobot_eval(checkpoint, args.out / f"eval_{slug}", [f"--env.type={args.env}"], args.eval_episodes)
     progress.update(1)
-    overall = json.loads((eval_dir / "eval_info.json").read_text())["overall"]
-    return {
-        "policy": name,
-        "success": overall["pc_success"] / 100.0,
-        "train_s": round(train_s, 1),
-        "eval_s": round(time.time() - start, 1),
-    }
+    return {"policy": name, "success": result["success"], "train_s": round(train_s, 1), "eval_s": result["eval_s"]}
 
 
 def write_results(rows: list[dict], args, expert_success: float, wall_s: float) -> str:
@@ -173,8 +107,8 @@ def write_results(rows: list[dict], args, expert_success: float, wall_s: float) 
     setup = (
         f"`{command.strip()}`: task `{args.env}`, {args.episodes} expert demos "
         f"(expert success {expert_success:.2f}), {args.steps} training steps x batch {args.batch_size} per policy, "
-        f"training seed {args.seed}, {args.eval_episodes} eval episodes (env seeds 10000+); "
-        f"{platform.machine()}, {os.cpu_count()} CPU cores, no GPU; whole demo {wall_s / 60:.1f} min wall-clock.\n"
+        f"training seed {args.seed}, {args.eval_episodes} eval episodes (env seeds {EVAL_SEED}+); "
+        f"{machine()}; whole demo {wall_s / 60:.1f} min wall-clock.\n"
     )
     header = "| policy | success | train time (s) | eval time (s) |\n|---|---|---|---|\n"
     body = "".join(f"| {r['policy']} | {r['success']:.2f} | {r['train_s']} | {r['eval_s']} |\n" for r in rows)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -164,3 +165,16 @@ def assert_same_actions(first: VpwemPolicy, second: VpwemPolicy, observations: l
         torch.manual_seed(5)
         outputs.append(torch.stack([policy.select_action(o) for o in observations]))
     torch.testing.assert_close(outputs[0], outputs[1], rtol=0, atol=0)
+
+
+def mikasa_skip_reason() -> str | None:
+    """Why the MIKASA tests cannot run here (None when they can): ManiSkill / MIKASA missing, or no Vulkan."""
+    missing = [name for name in ("mani_skill", "mikasa_robo_suite") if importlib.util.find_spec(name) is None]
+    if missing:
+        return f"{', '.join(missing)} not installed: run `sudo bash scripts/install_mikasa.sh`"
+    from lerobot_vpwem.envs.vulkan import vulkan_device_error
+
+    error = vulkan_device_error()
+    if error:
+        return f"SAPIEN finds no Vulkan device ({error}): run `sudo bash scripts/install_mikasa.sh`"
+    return None

@@ -5,28 +5,16 @@ Skipped as a whole only when ManiSkill / MIKASA are not installed or SAPIEN find
 ``scripts/install_mikasa.sh`` provides both. Dependency-free checks live in ``test_mikasa_config.py``.
 """
 
-import importlib.util
 import os
 
 os.environ["HF_HUB_OFFLINE"] = "1"
 
 import pytest  # noqa: E402
+from helpers import mikasa_skip_reason  # noqa: E402
 
-_MISSING = [name for name in ("mani_skill", "mikasa_robo_suite") if importlib.util.find_spec(name) is None]
-if _MISSING:
-    pytest.skip(
-        f"{', '.join(_MISSING)} not installed: run `sudo bash scripts/install_mikasa.sh`",
-        allow_module_level=True,
-    )
-
-from lerobot_vpwem.envs.vulkan import vulkan_device_error  # noqa: E402
-
-_VULKAN_ERROR = vulkan_device_error()
-if _VULKAN_ERROR:
-    pytest.skip(
-        f"SAPIEN finds no Vulkan device ({_VULKAN_ERROR}): run `sudo bash scripts/install_mikasa.sh`",
-        allow_module_level=True,
-    )
+_SKIP = mikasa_skip_reason()
+if _SKIP:
+    pytest.skip(_SKIP, allow_module_level=True)
 
 import json  # noqa: E402
 import subprocess  # noqa: E402

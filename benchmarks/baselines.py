@@ -1,0 +1,74 @@
+"""The paper's baselines and both VPWEM backbones in one harness: same data, same step budget, same seeds.
+
+Rows: DP with working memory only at context L = 2, 8, 32 (the paper's "longer context" comparison),
+DP-PTP (L = 8, past-action tokens in the loss, test-time selection among 4 sampled chunks by agreement
+with the executed actions), MaIL (Mamba denoiser, no episodic memory), MaIL-VPWEM, DP-VPWEM, and LeRobot's
+built-in ``diffusion`` policy (its U-Net at a CPU-sized width, sampled with 10 DDIM steps, fed the same
+state + cube features).
+
+Tasks: ``gap30`` (MIKASA RememberColor3, cue 5 steps, 30-step delay, 55 steps: the cue is out of even the
+L = 32 window at every choice step but the first) and ``reacher`` (the MuJoCo Reacher memory smoke task;
+all rows but LeRobot diffusion, which needs an image or ``observation.environment_state``).
+
+    python benchmarks/baselines.py                  # quick budget, both tasks, all rows
+    python benchmarks/baselines.py --tasks gap30 --variants "DP-VPWEM,DP (L=2)"
+
+Writes ``--out`` (default ``outputs/bench_baselines``): results.json, summary.json, results.md, success.png.
+"""
+
+from __future__ import annotations
+
+import mikasa_memory
+import runner
+from runner import Task, Variant
+
+BUDGETS = mikasa_memory.BUDGETS
+BASE_FLAGS = mikasa_memory.BASE_FLAGS
+TASKS = {
+    "gap30": mikasa_memory.TASKS["gap30"],
+    "reacher": Task("reacher", "reacher_memory", {}, ("--policy.max_history_frames=50",)),
+}
+
+
+def _dp(context: int, *extra: str) -> tuple[str, ...]:
+    return ("--policy.use_episodic_memory=false", f"--policy.n_obs_steps={context}", *extra)
+
+
+ROWS = [
+    Variant("DP (L=2)", _dp(2)),
+    Variant("DP (L=8)", _dp(8)),
+    Variant("DP (L=32)", _dp(32)),
+    Variant("DP-PTP (L=8)", _dp(8, "--policy.ptp_num_samples=4")),
+    Variant("MaIL", ("--policy.use_episodic_memory=false",), policy_type="mail_vpwem"),
+    Variant("MaIL-VPWEM", (), policy_type="mail_vpwem"),
+    Variant("DP-VPWEM", ()),
+    Variant(
+        "LeRobot diffusion",
+        (
+            "--policy.down_dims=[64,128,256]",
+            "--policy.n_action_steps=4",
+            "--policy.noise_scheduler_type=DDIM",  # 10 DDIM steps: 100 DDPM U-Net passes per chunk are too slow on CPU
+            "--policy.num_inference_steps=10",
+            "--policy.optimizer_lr=1e-3",
+            "--policy.scheduler_warmup_steps=100",
+        ),
+        policy_type="diffusion",
+    ),
+]
+# LeRobot's diffusion needs an image or `observation.environment_state`; the Reacher task has only a state.
+VARIANTS = {"gap30": ROWS, "reacher": [row for row in ROWS if row.policy_type != "diffusion"]}
+
+
+BENCHMARK = runner.Benchmark(
+    title="Baselines vs DP-VPWEM / MaIL-VPWEM",
+    description=__doc__,
+    default_out="outputs/bench_baselines",
+    budgets=BUDGETS,
+    tasks=TASKS,
+    variants=VARIANTS,
+    base_flags=BASE_FLAGS,
+)
+
+
+if __name__ == "__main__":
+    runner.main(BENCHMARK)

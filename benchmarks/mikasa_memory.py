@@ -1,0 +1,147 @@
+"""MIKASA-Robo memory benchmark: DP-VPWEM vs the same diffusion policy without episodic memory.
+
+Tasks (non-privileged state observation unless noted; see ``lerobot_vpwem/envs/mikasa.py``):
+
+* ``stock``: ``RememberColor3-VLA-v0`` (cue 1-5 steps, gap 1-5, 25 steps).
+* ``gap30`` / ``gap100`` / ``gap300`` (and ``gap5``): cue 5 steps, then a fixed cue-to-choice delay, then 20
+  steps to reach the cube: the delay sweep.
+* ``long``: ``RememberColor3-Long-VLA-v0`` (cue 10-100, gap 50-450, 600 steps).
+* ``rgb``: ``stock`` from the 64x64 base camera + proprio.
+
+Variants: ``DP-VPWEM`` (recurrent summary cache, the default), ``DP-VPWEM (input cache)`` (the reference
+code's finite receptive field, on the long-delay tasks) and ``DP (memory off)``, all with the same denoiser,
+size, data and step budget. Every run is ``lerobot-train`` then ``lerobot-eval`` on env seeds disjoint from
+the demos'. Success is the strict rule (``info["is_success"]``): the arm ends at rest on the cued cube and
+never rested on another; chance is 1/3.
+
+    python benchmarks/mikasa_memory.py                       # quick budget, all tasks
+    python benchmarks/mikasa_memory.py --tasks stock          # one task
+    python benchmarks/mikasa_memory.py --budget full          # the GPU-sized configuration
+
+Writes ``--out`` (default ``outputs/bench_mikasa``): results.json (every run), summary.json, results.md,
+success.png (per task) and delay.png (success vs delay). Reruns skip finished runs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import runner
+from runner import Budget, Task, Variant
+
+BUDGETS = {
+    # A check that every stage runs (the tests use it); its numbers mean nothing. 10 diffusion steps
+    # (both LeRobot's diffusion and VPWEM read `num_train_timesteps`) keep its evaluations short.
+    "smoke": Budget(
+        episodes=3, steps=4, batch_size=4, seeds=(1,), eval_episodes=2, flags=("--policy.num_train_timesteps=10",)
+    ),
+    # Sized for 2 CPU cores: one seed of one stock-task variant trains in ~10-15 min.
+    "quick": Budget(episodes=100, steps=2000, batch_size=64, seeds=(1, 2, 3), eval_episodes=50),
+    "full": Budget(episodes=200, steps=20000, batch_size=64, seeds=(1, 2, 3), eval_episodes=100),
+}
+
+# The paper's structure (L=2, M=2, N=2, S=8, DDPM 50, EMA) at width 128 and denoiser depth 4, tuned for a
+# small CPU budget (measured on this task, 2000 in-process steps, 30 eval episodes): predicting the clean
+# sample instead of the noise and no dropout took success from 0.00 to 0.10, and re-planning every 2 steps
+# instead of 4 (the arm must react to the cubes appearing) to 0.27.
+BASE_FLAGS = (
+    "--policy.dim_model=128",
+    "--policy.denoiser_layers=4",
+    "--policy.denoiser_dropout=0.0",
+    "--policy.denoiser_attn_dropout=0.0",
+    "--policy.prediction_type=sample",
+    "--policy.n_action_steps=2",
+    "--policy.optimizer_lr=1e-3",
+    "--policy.scheduler_warmup_steps=100",
+    "--policy.ema_decay=0.995",
+)
+
+
+def _history(frames: int, ratio: int = 5, sampling: str = "dense") -> tuple[str, ...]:
+    """Memory-frame flags. ``dense`` + ``first``: training reads the whole history and pushes the first frame
+    of every ``ratio``-frame segment, exactly the frames inference pushes (frame 0, the cue, among them)."""
+    return (
+        f"--policy.max_history_frames={frames}",
+        f"--policy.subsample_ratio={ratio}",
+        f"--policy.history_sampling={sampling}",
+        "--policy.memory_frame_choice=first",
+    )
+
+
+def _gap_task(gap: int) -> Task:
+    # cue 5 = subsample ratio: every strided phase holds exactly one cue frame, so strided loading works.
+    return Task(
+        f"gap{gap}",
+        "mikasa",
+        {"cue_steps": 5, "empty_steps": gap},
+        _history(5 + gap + 20, sampling="strided"),
+    )
+
+
+TASKS = {
+    "stock": Task("stock", "mikasa", {}, _history(25)),
+    **{f"gap{gap}": _gap_task(gap) for gap in (5, 30, 100, 300)},
+    "long": Task("long", "mikasa", {"task": "RememberColor3-Long-VLA-v0"}, _history(600, ratio=10, sampling="strided")),
+    "rgb": Task(
+        "rgb",
+        "mikasa",
+        {"obs_type": "pixels_agent_pos", "observation_height": 64, "observation_width": 64},
+        (*_history(25), "--policy.crop_ratio=0.9"),
+    ),
+}
+
+VPWEM = Variant("DP-VPWEM")
+INPUT_CACHE = Variant("DP-VPWEM (input cache)", ("--policy.summary_cache_mode=input",))
+MEMORY_OFF = Variant("DP (memory off)", ("--policy.use_episodic_memory=false",))
+DELAY_TASKS = ("gap5", "gap30", "gap100", "gap300", "long")
+VARIANTS = {name: [VPWEM, INPUT_CACHE, MEMORY_OFF] if name in DELAY_TASKS else [VPWEM, MEMORY_OFF] for name in TASKS}
+
+
+def delay_plot(summary: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    gaps = {name: int(name.removeprefix("gap")) for name in TASKS if name.startswith("gap")}
+    fig, ax = plt.subplots(figsize=(4.8, 3.4))
+    for variant in (VPWEM, INPUT_CACHE, MEMORY_OFF):
+        points = sorted(
+            (gaps[r["task"]], r["success_mean"], r["success_std"])
+            for r in summary
+            if r["task"] in gaps and r["variant"] == variant.name
+        )
+        if points:
+            x, y, err = zip(*points, strict=True)
+            ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=variant.name)
+    ax.axhline(1 / 3, ls="--", c="k", lw=0.8, label="chance")
+    ax.set_xscale("log")
+    ax.set_xlabel("cue-to-choice delay (steps)")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+BENCHMARK = runner.Benchmark(
+    title="MIKASA-Robo RememberColor3: DP-VPWEM vs memory-off DP",
+    description=__doc__,
+    default_out="outputs/bench_mikasa",
+    budgets=BUDGETS,
+    tasks=TASKS,
+    variants=VARIANTS,
+    base_flags=BASE_FLAGS,
+    chance=1 / 3,
+)
+
+
+def main() -> None:
+    args, summary = runner.main(BENCHMARK)
+    if any(r["task"].startswith("gap") for r in summary):
+        delay_plot(summary, args.out / "delay.png")
+
+
+if __name__ == "__main__":
+    main()

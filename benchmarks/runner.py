@@ -1,0 +1,266 @@
+"""Shared benchmark runner: one dataset per task, every (variant, seed) trained by lerobot-train and
+evaluated by lerobot-eval, then a table (mean ± std over seeds), a JSON file and a PNG bar plot.
+
+A benchmark module declares its ``Task``s and ``Variant``s and calls :func:`main`. Results are written
+incrementally (``results.json`` after every run), and a rerun with the same ``--out`` skips the runs whose
+results are already there, so a long benchmark can be resumed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from tqdm import tqdm
+
+from lerobot_vpwem.envs.collect import collect_dataset
+from lerobot_vpwem.experiment import EVAL_SEED, lerobot_eval, lerobot_train, machine, mean_std
+
+
+@dataclass(frozen=True)
+class Task:
+    """One dataset + one eval env: ``env`` kwargs are fields of the env's EnvConfig (``--env.<k>=<v>``)."""
+
+    name: str
+    env_type: str
+    env: dict = field(default_factory=dict)
+    policy_flags: tuple[str, ...] = ()  # task-specific VPWEM-family flags (history length, ...)
+
+    def env_flags(self) -> list[str]:
+        return [f"--env.type={self.env_type}", *(f"--env.{k}={v}" for k, v in self.env.items())]
+
+
+VPWEM_FAMILY = ("vpwem", "mail_vpwem")
+
+
+@dataclass(frozen=True)
+class Variant:
+    """A policy to compare. VPWEM-family variants get the benchmark's base flags and the task's flags
+    before their own; other policy types (LeRobot's ``diffusion``) get only their own."""
+
+    name: str
+    flags: tuple[str, ...] = ()
+    policy_type: str = "vpwem"
+
+    @property
+    def slug(self) -> str:
+        return "".join(c if c.isalnum() else "_" for c in self.name.lower()).strip("_")
+
+    def all_flags(self, base_flags: tuple[str, ...], task: Task) -> list[str]:
+        if self.policy_type in VPWEM_FAMILY:
+            return [*base_flags, *task.policy_flags, *self.flags]
+        return list(self.flags)
+
+
+@dataclass(frozen=True)
+class Budget:
+    episodes: int
+    steps: int
+    batch_size: int
+    seeds: tuple[int, ...]
+    eval_episodes: int
+    flags: tuple[str, ...] = ()  # policy flags for every run of this budget, after the variant's
+
+
+def parse_args(description: str, budgets: dict[str, Budget], tasks: dict[str, Task], default_out: str):
+    parser = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--budget", choices=sorted(budgets), default="quick")
+    parser.add_argument("--tasks", default=",".join(tasks), help=f"comma-separated subset of {','.join(tasks)}")
+    parser.add_argument("--variants", default=None, help="comma-separated variant names (default: all)")
+    parser.add_argument("--seeds", default=None, help="comma-separated training seeds (default: the budget's)")
+    parser.add_argument("--steps", type=int, default=None, help="override the budget's training steps")
+    parser.add_argument("--episodes", type=int, default=None, help="override the budget's demo count")
+    parser.add_argument("--eval-episodes", type=int, default=None)
+    parser.add_argument("--out", type=Path, default=Path(default_out))
+    args = parser.parse_args()
+    budget = budgets[args.budget]
+    args.budget_spec = Budget(
+        episodes=args.episodes or budget.episodes,
+        steps=args.steps or budget.steps,
+        batch_size=budget.batch_size,
+        seeds=tuple(int(s) for s in args.seeds.split(",")) if args.seeds else budget.seeds,
+        eval_episodes=args.eval_episodes or budget.eval_episodes,
+        flags=budget.flags,
+    )
+    unknown = set(args.tasks.split(",")) - set(tasks)
+    if unknown:
+        parser.error(f"unknown task(s) {sorted(unknown)}; choose from {sorted(tasks)}")
+    return args
+
+
+def run(
+    args, tasks: dict[str, Task], variants: dict[str, list[Variant]], base_flags: tuple[str, ...], title: str
+) -> dict:
+    """Train + evaluate every selected (task, variant, seed); returns the results dict (also on disk)."""
+    budget: Budget = args.budget_spec
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    results_path = out / "results.json"
+    results = json.loads(results_path.read_text()) if results_path.exists() else {"runs": [], "datasets": {}}
+    done = {(r["task"], r["variant"], r["seed"], r["steps"]) for r in results["runs"]}
+    selected = [tasks[name] for name in args.tasks.split(",")]
+    wanted = set(args.variants.split(",")) if args.variants else None
+    plan = [
+        (task, variant, seed)
+        for task in selected
+        for variant in variants[task.name]
+        if wanted is None or variant.name in wanted
+        for seed in budget.seeds
+    ]
+    start = time.time()
+    for task, variant, seed in tqdm(plan, desc=title, unit="run"):
+        if (task.name, variant.name, seed, budget.steps) in done:
+            continue
+        dataset = _dataset(task, budget, out, results)
+        results_path.write_text(json.dumps(results, indent=2))
+        run_dir = out / task.name / f"{variant.slug}_seed{seed}"
+        flags = [*variant.all_flags(base_flags, task), *budget.flags]
+        checkpoint, train_s = lerobot_train(
+            dataset, run_dir / "train", budget.steps, budget.batch_size, seed, flags, policy_type=variant.policy_type
+        )
+        evaluation = lerobot_eval(checkpoint, run_dir / "eval", task.env_flags(), budget.eval_episodes)
+        results["runs"].append(
+            {
+                "task": task.name,
+                "variant": variant.name,
+                "policy_type": variant.policy_type,
+                "flags": flags,
+                "seed": seed,
+                "dataset": str(dataset),
+                "steps": budget.steps,
+                "batch_size": budget.batch_size,
+                "success": evaluation["success"],
+                "eval_episodes": len(evaluation["successes"]),
+                "train_s": round(train_s, 1),
+                "eval_s": evaluation["eval_s"],
+            }
+        )
+        results_path.write_text(json.dumps(results, indent=2))
+        shutil.rmtree(run_dir / "train" / "checkpoints", ignore_errors=True)  # keep logs, not weights
+    results["setup"] = {
+        "command": "python " + " ".join(sys.argv),
+        "budget": asdict(budget),
+        "machine": machine(),
+        "eval_env_seeds": f"{EVAL_SEED}..{EVAL_SEED + budget.eval_episodes - 1}",
+        "wall_s_last_invocation": round(time.time() - start, 1),
+    }
+    results_path.write_text(json.dumps(results, indent=2))
+    return results
+
+
+def _dataset(task: Task, budget: Budget, out: Path, results: dict) -> Path:
+    root = out / "data" / f"{task.name}_{budget.episodes}"
+    if root.exists() and str(root) in results["datasets"]:
+        return root
+    shutil.rmtree(root, ignore_errors=True)
+    root, expert_success = collect_dataset(task.env_type, root, budget.episodes, seed=0, progress=False, **task.env)
+    results["datasets"][str(root)] = {"task": task.name, "episodes": budget.episodes, "expert_success": expert_success}
+    return root
+
+
+def summarise(results: dict, tasks: list[str], steps: int) -> list[dict]:
+    """One row per (task, variant): mean ± std over the seeds measured at ``steps``."""
+    rows = {}
+    for r in results["runs"]:
+        if r["task"] in tasks and r["steps"] == steps:
+            rows.setdefault((r["task"], r["variant"]), []).append(r)
+    summary = []
+    for (task, variant), runs in rows.items():
+        mean, std = mean_std([r["success"] for r in runs])
+        summary.append(
+            {
+                "task": task,
+                "variant": variant,
+                "seeds": [r["seed"] for r in runs],
+                "success_mean": round(mean, 3),
+                "success_std": round(std, 3),
+                "per_seed": [r["success"] for r in runs],
+                "eval_episodes": runs[0]["eval_episodes"],
+                "train_s_mean": round(sum(r["train_s"] for r in runs) / len(runs), 1),
+            }
+        )
+    return summary
+
+
+def table(summary: list[dict]) -> str:
+    lines = [
+        "| task | policy | success (mean ± std) | per seed | eval eps/seed | train s/seed |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in summary:
+        per_seed = ", ".join(f"{s:.2f}" for s in row["per_seed"])
+        lines.append(
+            f"| {row['task']} | {row['variant']} | {row['success_mean']:.2f} ± {row['success_std']:.2f} | {per_seed} "
+            f"| {row['eval_episodes']} | {row['train_s_mean']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def bar_plot(summary: list[dict], path: Path, title: str, chance: float | None = None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(dict.fromkeys(row["task"] for row in summary))
+    fig, axes = plt.subplots(1, len(tasks), figsize=(2.0 + 0.6 * len(summary), 3.8), squeeze=False)
+    for ax, task in zip(axes[0], tasks, strict=True):
+        rows = [row for row in summary if row["task"] == task]
+        ax.bar(
+            range(len(rows)), [r["success_mean"] for r in rows], yerr=[r["success_std"] for r in rows], capsize=3
+        )
+        ax.set_xticks(range(len(rows)), [r["variant"] for r in rows], rotation=30, ha="right", fontsize=8)
+        if chance is not None:
+            ax.axhline(chance, ls="--", c="k", lw=0.8, label=f"chance ({chance:.2f})")
+            ax.legend(loc="upper right", fontsize=7)
+        ax.set_ylim(0, 1)
+        ax.set_title(task, fontsize=9)
+    axes[0][0].set_ylabel("success rate")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def report(results: dict, summary: list[dict], out: Path, title: str) -> str:
+    setup = results["setup"]
+    budget = setup["budget"]
+    text = (
+        f"`{setup['command']}`: {budget['episodes']} expert demos per task, {budget['steps']} training steps x batch "
+        f"{budget['batch_size']} per run, training seeds {list(budget['seeds'])}, {budget['eval_episodes']} eval "
+        f"episodes per run (env seeds {setup['eval_env_seeds']}); {setup['machine']}.\n\n" + table(summary)
+    )
+    (out / "results.md").write_text(f"# {title}\n\n{text}")
+    (out / "summary.json").write_text(json.dumps({"setup": setup, "rows": summary}, indent=2))
+    return text
+
+
+@dataclass(frozen=True)
+class Benchmark:
+    """Everything a benchmark module declares; :func:`main` runs it from the command line."""
+
+    title: str
+    description: str
+    default_out: str
+    budgets: dict[str, Budget]
+    tasks: dict[str, Task]
+    variants: dict[str, list[Variant]]
+    base_flags: tuple[str, ...]
+    chance: float | None = None
+
+
+def main(benchmark: Benchmark) -> tuple[argparse.Namespace, list[dict]]:
+    """Parse the command line, run what is missing, write and print the report. Returns (args, summary)."""
+    args = parse_args(benchmark.description, benchmark.budgets, benchmark.tasks, benchmark.default_out)
+    results = run(args, benchmark.tasks, benchmark.variants, benchmark.base_flags, benchmark.title)
+    summary = summarise(results, list(benchmark.tasks), args.budget_spec.steps)
+    print(report(results, summary, args.out, benchmark.title))
+    bar_plot(summary, args.out / "success.png", benchmark.title, chance=benchmark.chance)
+    print(f"results: {args.out}/results.md, summary.json, success.png")
+    return args, summary
+

@@ -1,0 +1,92 @@
+"""Benchmarks (``benchmarks/``): the runner's bookkeeping, and each benchmark command end to end at its
+``smoke`` budget (real collection, lerobot-train and lerobot-eval; the numbers are meaningless)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from helpers import mikasa_skip_reason
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+import baselines  # noqa: E402
+import mikasa_memory  # noqa: E402
+import runner  # noqa: E402
+
+
+def _run(task: str, variant: str, seed: int, success: float, steps: int = 100) -> dict:
+    return {"task": task, "variant": variant, "seed": seed, "steps": steps, "success": success,
+            "eval_episodes": 50, "train_s": 10.0}
+
+
+def test_summary_is_mean_and_sample_std_over_seeds_at_the_requested_steps():
+    results = {"runs": [
+        _run("stock", "A", 1, 0.9), _run("stock", "A", 2, 0.7), _run("stock", "A", 3, 0.8),
+        _run("stock", "B", 1, 0.3), _run("stock", "A", 4, 0.0, steps=5),  # other budget: ignored
+        _run("gap30", "A", 1, 0.5),
+    ]}
+    rows = {(r["task"], r["variant"]): r for r in runner.summarise(results, ["stock"], steps=100)}
+    assert set(rows) == {("stock", "A"), ("stock", "B")}
+    assert rows["stock", "A"]["success_mean"] == pytest.approx(0.8)
+    assert rows["stock", "A"]["success_std"] == pytest.approx(0.1)
+    assert rows["stock", "A"]["seeds"] == [1, 2, 3]
+    assert rows["stock", "B"]["success_std"] == 0.0
+    assert "| stock | A | 0.80 ± 0.10 | 0.90, 0.70, 0.80 |" in runner.table(list(rows.values()))
+
+
+def test_only_vpwem_family_variants_get_the_base_and_task_flags():
+    task = runner.Task("t", "mikasa", {"cue_steps": 5}, ("--policy.max_history_frames=30",))
+    assert task.env_flags() == ["--env.type=mikasa", "--env.cue_steps=5"]
+    base = ("--policy.dim_model=128",)
+    ours = runner.Variant("MaIL", ("--policy.use_episodic_memory=false",), policy_type="mail_vpwem")
+    theirs = runner.Variant("LeRobot diffusion", ("--policy.n_action_steps=4",), policy_type="diffusion")
+    assert ours.all_flags(base, task) == [*base, *task.policy_flags, "--policy.use_episodic_memory=false"]
+    assert theirs.all_flags(base, task) == ["--policy.n_action_steps=4"]
+    assert ours.slug == "mail" and theirs.slug == "lerobot_diffusion"
+
+
+def test_benchmark_tables_have_the_rows_the_issues_ask_for():
+    assert [v.name for v in mikasa_memory.VARIANTS["stock"]] == ["DP-VPWEM", "DP (memory off)"]
+    assert [v.name for v in mikasa_memory.VARIANTS["long"]] == ["DP-VPWEM", "DP-VPWEM (input cache)", "DP (memory off)"]
+    assert {f"gap{g}" for g in (5, 30, 100, 300)} <= set(mikasa_memory.TASKS)
+    assert [v.name for v in baselines.ROWS] == [
+        "DP (L=2)", "DP (L=8)", "DP (L=32)", "DP-PTP (L=8)", "MaIL", "MaIL-VPWEM", "DP-VPWEM", "LeRobot diffusion",
+    ]
+    # Episode length = cue + gap + 20 steps: the history covers the whole episode.
+    assert "--policy.max_history_frames=55" in mikasa_memory.TASKS["gap30"].policy_flags
+
+
+def _benchmark(script: str, out: Path, *args: str) -> dict:
+    result = subprocess.run(
+        [sys.executable, str(REPO / "benchmarks" / script), "--budget", "smoke", "--out", str(out), *args],
+        capture_output=True, text=True, timeout=900, env={**__import__("os").environ, "HF_HUB_OFFLINE": "1"},
+    )
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-5000:]
+    for name in ("results.md", "summary.json", "success.png", "results.json"):
+        assert (out / name).is_file(), name
+    return json.loads((out / "summary.json").read_text())
+
+
+@pytest.mark.skipif(mikasa_skip_reason() is not None, reason=str(mikasa_skip_reason()))
+def test_mikasa_benchmark_runs_end_to_end_and_resumes(tmp_path):
+    summary = _benchmark("mikasa_memory.py", tmp_path, "--tasks", "stock")
+    assert [(r["task"], r["variant"]) for r in summary["rows"]] == [("stock", "DP-VPWEM"), ("stock", "DP (memory off)")]
+    assert all(r["eval_episodes"] == 2 and 0.0 <= r["success_mean"] <= 1.0 for r in summary["rows"])
+    runs = json.loads((tmp_path / "results.json").read_text())["runs"]
+    assert runs[0]["flags"][: len(mikasa_memory.BASE_FLAGS)] == list(mikasa_memory.BASE_FLAGS)
+    # A rerun finds every run done: nothing is retrained.
+    _benchmark("mikasa_memory.py", tmp_path, "--tasks", "stock")
+    assert json.loads((tmp_path / "results.json").read_text())["runs"] == runs
+
+
+@pytest.mark.skipif(mikasa_skip_reason() is not None, reason=str(mikasa_skip_reason()))
+def test_baselines_benchmark_trains_lerobot_diffusion_and_long_context_dp_on_the_same_data(tmp_path):
+    # MaIL's CLI path is covered by test_mail_vpwem.py; its CPU eval (mambapy) is too slow for this smoke run.
+    summary = _benchmark("baselines.py", tmp_path, "--tasks", "gap30", "--variants", "LeRobot diffusion,DP (L=8)")
+    assert {r["variant"] for r in summary["rows"]} == {"LeRobot diffusion", "DP (L=8)"}
+    runs = json.loads((tmp_path / "results.json").read_text())["runs"]
+    assert {r["policy_type"] for r in runs} == {"diffusion", "vpwem"}
+    assert len({r["dataset"] for r in runs}) == 1
