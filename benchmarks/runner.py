@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import shutil
 import sys
 import time
@@ -49,7 +50,7 @@ class Variant:
 
     @property
     def slug(self) -> str:
-        return "".join(c if c.isalnum() else "_" for c in self.name.lower()).strip("_")
+        return re.sub(r"[^a-z0-9]+", "_", self.name.lower()).strip("_")
 
     def all_flags(self, base_flags: tuple[str, ...], task: Task) -> list[str]:
         if self.policy_type in VPWEM_FAMILY:
@@ -105,12 +106,13 @@ def run(
     done = {(r["task"], r["variant"], r["seed"], r["steps"]) for r in results["runs"]}
     selected = [tasks[name] for name in args.tasks.split(",")]
     wanted = set(args.variants.split(",")) if args.variants else None
+    # Seed-major: an interrupted benchmark has every variant at the seeds it finished, so they compare.
     plan = [
         (task, variant, seed)
+        for seed in budget.seeds
         for task in selected
         for variant in variants[task.name]
         if wanted is None or variant.name in wanted
-        for seed in budget.seeds
     ]
     start = time.time()
     for task, variant, seed in tqdm(plan, desc=title, unit="run"):
@@ -163,11 +165,12 @@ def _dataset(task: Task, budget: Budget, out: Path, results: dict) -> Path:
     return root
 
 
-def summarise(results: dict, tasks: list[str], steps: int) -> list[dict]:
-    """One row per (task, variant): mean ± std over the seeds measured at ``steps``."""
+def summarise(results: dict, tasks: list[str], steps: int, seeds: tuple[int, ...]) -> list[dict]:
+    """One row per (task, variant): mean ± std over the runs measured at ``steps`` with one of ``seeds``
+    (so ``--seeds 1`` reports seed 1 even when results.json holds more)."""
     rows = {}
     for r in results["runs"]:
-        if r["task"] in tasks and r["steps"] == steps:
+        if r["task"] in tasks and r["steps"] == steps and r["seed"] in seeds:
             rows.setdefault((r["task"], r["variant"]), []).append(r)
     summary = []
     for (task, variant), runs in rows.items():
@@ -258,7 +261,7 @@ def main(benchmark: Benchmark) -> tuple[argparse.Namespace, list[dict]]:
     """Parse the command line, run what is missing, write and print the report. Returns (args, summary)."""
     args = parse_args(benchmark.description, benchmark.budgets, benchmark.tasks, benchmark.default_out)
     results = run(args, benchmark.tasks, benchmark.variants, benchmark.base_flags, benchmark.title)
-    summary = summarise(results, list(benchmark.tasks), args.budget_spec.steps)
+    summary = summarise(results, args.tasks.split(","), args.budget_spec.steps, args.budget_spec.seeds)
     print(report(results, summary, args.out, benchmark.title))
     bar_plot(summary, args.out / "success.png", benchmark.title, chance=benchmark.chance)
     print(f"results: {args.out}/results.md, summary.json, success.png")

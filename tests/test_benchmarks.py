@@ -28,13 +28,15 @@ def test_summary_is_mean_and_sample_std_over_seeds_at_the_requested_steps():
         _run("stock", "B", 1, 0.3), _run("stock", "A", 4, 0.0, steps=5),  # other budget: ignored
         _run("gap30", "A", 1, 0.5),
     ]}
-    rows = {(r["task"], r["variant"]): r for r in runner.summarise(results, ["stock"], steps=100)}
+    rows = {(r["task"], r["variant"]): r for r in runner.summarise(results, ["stock"], steps=100, seeds=(1, 2, 3, 4))}
     assert set(rows) == {("stock", "A"), ("stock", "B")}
     assert rows["stock", "A"]["success_mean"] == pytest.approx(0.8)
     assert rows["stock", "A"]["success_std"] == pytest.approx(0.1)
     assert rows["stock", "A"]["seeds"] == [1, 2, 3]
     assert rows["stock", "B"]["success_std"] == 0.0
     assert "| stock | A | 0.80 ± 0.10 | 0.90, 0.70, 0.80 |" in runner.table(list(rows.values()))
+    only_seed_2 = runner.summarise(results, ["stock"], steps=100, seeds=(2,))
+    assert [(r["variant"], r["per_seed"]) for r in only_seed_2] == [("A", [0.7])]
 
 
 def test_only_vpwem_family_variants_get_the_base_and_task_flags():
@@ -46,6 +48,7 @@ def test_only_vpwem_family_variants_get_the_base_and_task_flags():
     assert ours.all_flags(base, task) == [*base, *task.policy_flags, "--policy.use_episodic_memory=false"]
     assert theirs.all_flags(base, task) == ["--policy.n_action_steps=4"]
     assert ours.slug == "mail" and theirs.slug == "lerobot_diffusion"
+    assert runner.Variant("DP (memory off)").slug == "dp_memory_off"
 
 
 def test_benchmark_tables_have_the_rows_the_issues_ask_for():
