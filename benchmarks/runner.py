@@ -197,8 +197,9 @@ def table(summary: list[dict]) -> str:
     ]
     for row in summary:
         per_seed = ", ".join(f"{s:.2f}" for s in row["per_seed"])
+        spread = f"± {row['success_std']:.2f}" if len(row["per_seed"]) > 1 else "(1 seed, no std)"
         lines.append(
-            f"| {row['task']} | {row['variant']} | {row['success_mean']:.2f} ± {row['success_std']:.2f} | {per_seed} "
+            f"| {row['task']} | {row['variant']} | {row['success_mean']:.2f} {spread} | {per_seed} "
             f"| {row['eval_episodes']} | {row['train_s_mean']} |"
         )
     return "\n".join(lines) + "\n"
@@ -211,7 +212,7 @@ def bar_plot(summary: list[dict], path: Path, title: str, chance: float | None =
     import matplotlib.pyplot as plt
 
     tasks = list(dict.fromkeys(row["task"] for row in summary))
-    fig, axes = plt.subplots(1, len(tasks), figsize=(2.0 + 0.6 * len(summary), 3.8), squeeze=False)
+    fig, axes = plt.subplots(1, len(tasks), figsize=(max(5.5, 2.0 + 0.6 * len(summary)), 3.8), squeeze=False)
     for ax, task in zip(axes[0], tasks, strict=True):
         rows = [row for row in summary if row["task"] == task]
         ax.bar(
@@ -236,7 +237,10 @@ def report(results: dict, summary: list[dict], out: Path, title: str) -> str:
     text = (
         f"`{setup['command']}`: {budget['episodes']} expert demos per task, {budget['steps']} training steps x batch "
         f"{budget['batch_size']} per run, training seeds {list(budget['seeds'])}, {budget['eval_episodes']} eval "
-        f"episodes per run (env seeds {setup['eval_env_seeds']}); {setup['machine']}.\n\n" + table(summary)
+        f"episodes per run (env seeds {setup['eval_env_seeds']}); {setup['machine']}. Expert success on the demos: "
+        + ", ".join(f"{d['task']} {d['expert_success']:.2f}" for d in results["datasets"].values())
+        + ".\n\n"
+        + table(summary)
     )
     (out / "results.md").write_text(f"# {title}\n\n{text}")
     (out / "summary.json").write_text(json.dumps({"setup": setup, "rows": summary}, indent=2))

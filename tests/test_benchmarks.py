@@ -35,6 +35,7 @@ def test_summary_is_mean_and_sample_std_over_seeds_at_the_requested_steps():
     assert rows["stock", "A"]["seeds"] == [1, 2, 3]
     assert rows["stock", "B"]["success_std"] == 0.0
     assert "| stock | A | 0.80 ± 0.10 | 0.90, 0.70, 0.80 |" in runner.table(list(rows.values()))
+    assert "| stock | B | 0.30 (1 seed, no std) |" in runner.table(list(rows.values()))
     only_seed_2 = runner.summarise(results, ["stock"], steps=100, seeds=(2,))
     assert [(r["variant"], r["per_seed"]) for r in only_seed_2] == [("A", [0.7])]
 
