@@ -86,7 +86,7 @@ TASKS = {
         "rgb",
         "mikasa",
         {"obs_type": "pixels_agent_pos", "observation_height": 64, "observation_width": 64},
-        (*_history(25), "--policy.crop_ratio=0.9"),
+        _history(25),
     ),
 }
 

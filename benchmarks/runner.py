@@ -14,7 +14,7 @@ import re
 import shutil
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from tqdm import tqdm
@@ -80,13 +80,12 @@ def parse_args(description: str, budgets: dict[str, Budget], tasks: dict[str, Ta
     parser.add_argument("--out", type=Path, default=Path(default_out))
     args = parser.parse_args()
     budget = budgets[args.budget]
-    args.budget_spec = Budget(
+    args.budget_spec = replace(
+        budget,
         episodes=args.episodes or budget.episodes,
         steps=args.steps or budget.steps,
-        batch_size=budget.batch_size,
         seeds=tuple(int(s) for s in args.seeds.split(",")) if args.seeds else budget.seeds,
         eval_episodes=args.eval_episodes or budget.eval_episodes,
-        flags=budget.flags,
     )
     unknown = set(args.tasks.split(",")) - set(tasks)
     if unknown:
@@ -106,6 +105,9 @@ def run(
     done = {(r["task"], r["variant"], r["seed"], r["steps"]) for r in results["runs"]}
     selected = [tasks[name] for name in args.tasks.split(",")]
     wanted = set(args.variants.split(",")) if args.variants else None
+    known = {variant.name for task in selected for variant in variants[task.name]}
+    if wanted is not None and wanted - known:
+        raise SystemExit(f"unknown variant(s) {sorted(wanted - known)} for these tasks; choose from {sorted(known)}")
     # Seed-major: an interrupted benchmark has every variant at the seeds it finished, so they compare.
     plan = [
         (task, variant, seed)
@@ -238,7 +240,11 @@ def report(results: dict, summary: list[dict], out: Path, title: str) -> str:
         f"`{setup['command']}`: {budget['episodes']} expert demos per task, {budget['steps']} training steps x batch "
         f"{budget['batch_size']} per run, training seeds {list(budget['seeds'])}, {budget['eval_episodes']} eval "
         f"episodes per run (env seeds {setup['eval_env_seeds']}); {setup['machine']}. Expert success on the demos: "
-        + ", ".join(f"{d['task']} {d['expert_success']:.2f}" for d in results["datasets"].values())
+        + ", ".join(
+            f"{d['task']} {d['expert_success']:.2f}"
+            for d in results["datasets"].values()
+            if d["task"] in {row["task"] for row in summary} and d["episodes"] == budget["episodes"]
+        )
         + ".\n\n"
         + table(summary)
     )

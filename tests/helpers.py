@@ -178,3 +178,32 @@ def mikasa_skip_reason() -> str | None:
     if error:
         return f"SAPIEN finds no Vulkan device ({error}): run `sudo bash scripts/install_mikasa.sh`"
     return None
+
+
+def check_vector_env_rollout(env_type: str, expected: dict[str, tuple], **env_kwargs) -> None:
+    """Build ``env_type`` through LeRobot's ``make_env`` (2 rows), check that the policy features are exactly
+    ``expected`` minus the batch axis, and run one random-action episode checking LeRobot's observation
+    shapes each step, termination at the last step only, and a bool ``is_success`` in ``final_info``."""
+    import gymnasium as gym
+    import numpy as np
+    from lerobot.envs.factory import make_env, make_env_config
+    from lerobot.envs.utils import env_to_policy_features, preprocess_observation
+
+    cfg = make_env_config(env_type, **env_kwargs)
+    policy_features = env_to_policy_features(cfg)
+    assert {k: v.shape for k, v in policy_features.items() if k != "action"} == {k: v[1:] for k, v in expected.items()}
+    envs = make_env(cfg, n_envs=2)
+    vec = envs[env_type][0]
+    assert isinstance(vec, gym.vector.VectorEnv) and vec.num_envs == 2
+    assert vec.call("_max_episode_steps") == (cfg.episode_length,) * 2
+    assert all(isinstance(s, str) for s in vec.call("task_description") + vec.call("task"))
+    obs, _ = vec.reset(seed=[0, 1])
+    rng = np.random.default_rng(0)
+    for step in range(cfg.episode_length):
+        batch = preprocess_observation(obs)
+        assert {k: tuple(v.shape) for k, v in batch.items()} == expected
+        obs, _, terminated, truncated, info = vec.step(rng.uniform(-1, 1, vec.action_space.shape).astype(np.float32))
+        assert terminated.any() == (step == cfg.episode_length - 1)
+    assert info["final_info"]["is_success"].dtype == bool
+    vec.close()
+

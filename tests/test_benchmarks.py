@@ -2,6 +2,7 @@
 ``smoke`` budget (real collection, lerobot-train and lerobot-eval; the numbers are meaningless)."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -66,7 +67,7 @@ def test_benchmark_tables_have_the_rows_the_issues_ask_for():
 def _benchmark(script: str, out: Path, *args: str) -> dict:
     result = subprocess.run(
         [sys.executable, str(REPO / "benchmarks" / script), "--budget", "smoke", "--out", str(out), *args],
-        capture_output=True, text=True, timeout=900, env={**__import__("os").environ, "HF_HUB_OFFLINE": "1"},
+        capture_output=True, text=True, timeout=900, env={**os.environ, "HF_HUB_OFFLINE": "1"},
     )
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-5000:]
     for name in ("results.md", "summary.json", "success.png", "results.json"):
@@ -94,3 +95,12 @@ def test_baselines_benchmark_trains_lerobot_diffusion_and_long_context_dp_on_the
     runs = json.loads((tmp_path / "results.json").read_text())["runs"]
     assert {r["policy_type"] for r in runs} == {"diffusion", "vpwem"}
     assert len({r["dataset"] for r in runs}) == 1
+
+
+def test_an_unknown_variant_name_is_refused_before_any_work(tmp_path):
+    args = runner.argparse.Namespace(
+        budget_spec=mikasa_memory.BUDGETS["smoke"], out=tmp_path, tasks="stock", variants="DP-VPWEM,DP (memroy off)"
+    )
+    with pytest.raises(SystemExit, match=r"unknown variant\(s\) \['DP \(memroy off\)'\]"):
+        runner.run(args, mikasa_memory.TASKS, mikasa_memory.VARIANTS, mikasa_memory.BASE_FLAGS, "t")
+    assert not (tmp_path / "data").exists()

@@ -8,7 +8,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 
-import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
@@ -20,7 +19,7 @@ from lerobot_vpwem.envs.experts import DEFAULT_NOISE, NoisyExpert  # noqa: E402
 from lerobot_vpwem.envs.reacher_expert import joint_pd, reacher_memory_expert, two_link_ik  # noqa: E402
 from lerobot_vpwem.envs.reacher_memory import ReacherMemory  # noqa: E402
 
-from helpers import rollout  # noqa: E402
+from helpers import check_vector_env_rollout, rollout  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -357,29 +356,7 @@ def test_collect_cli(tmp_path, capsys):
     ],
 )
 def test_make_env_vector_rollout(env_type, kwargs, expected):
-    from lerobot.envs.factory import make_env, make_env_config
-    from lerobot.envs.utils import env_to_policy_features, preprocess_observation
-
-    cfg = make_env_config(env_type, **kwargs)
-    policy_features = env_to_policy_features(cfg)
-    for key, shape in expected.items():
-        assert policy_features[key].shape == shape[1:]
-    envs = make_env(cfg, n_envs=2)
-    vec = envs[env_type][0]
-    assert isinstance(vec, gym.vector.VectorEnv) and vec.num_envs == 2
-    assert vec.call("_max_episode_steps") == (cfg.episode_length,) * 2
-    assert all(isinstance(s, str) for s in vec.call("task_description") + vec.call("task"))
-    obs, _ = vec.reset(seed=[0, 1])
-    rng = np.random.default_rng(0)
-    for step in range(cfg.episode_length):
-        batch = preprocess_observation(obs)
-        assert {k: tuple(v.shape) for k, v in batch.items()} == expected
-        obs, _, terminated, truncated, info = vec.step(
-            rng.uniform(-1, 1, vec.action_space.shape).astype(np.float32)
-        )
-        assert terminated.any() == (step == cfg.episode_length - 1)
-    assert info["final_info"]["is_success"].dtype == bool
-    vec.close()
+    check_vector_env_rollout(env_type, expected, **kwargs)
 
 
 def test_config_features_follow_knobs():

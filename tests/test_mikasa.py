@@ -35,7 +35,7 @@ from lerobot_vpwem.envs.mikasa_expert import (  # noqa: E402
     wrong_cube_expert,
 )
 
-from helpers import rollout  # noqa: E402
+from helpers import check_vector_env_rollout, rollout  # noqa: E402
 
 HOLD = hold_action()
 
@@ -255,29 +255,8 @@ def test_collect_roundtrip(tmp_path):
 
 
 def test_make_env_builds_a_vector_env_and_steps_it():
-    from lerobot.envs.factory import make_env, make_env_config
-    from lerobot.envs.utils import env_to_policy_features, preprocess_observation
-
-    cfg = make_env_config("mikasa")
-    expected = {"observation.state": (2, 25), "observation.environment_state": (2, 12)}
-    policy_features = env_to_policy_features(cfg)
-    assert {k: v.shape for k, v in policy_features.items() if k != "action"} == {
-        k: v[1:] for k, v in expected.items()
-    }
-    envs = make_env(cfg, n_envs=2)
-    vec = envs["mikasa"][0]
-    assert isinstance(vec, gym.vector.VectorEnv) and vec.num_envs == 2
-    assert vec.call("_max_episode_steps") == (25, 25)
-    assert all(isinstance(s, str) for s in vec.call("task_description") + vec.call("task"))
-    obs, _ = vec.reset(seed=[0, 1])
-    rng = np.random.default_rng(0)
-    for step in range(cfg.episode_length):
-        batch = preprocess_observation(obs)
-        assert {k: tuple(v.shape) for k, v in batch.items()} == expected
-        obs, _, terminated, truncated, info = vec.step(rng.uniform(-1, 1, vec.action_space.shape).astype(np.float32))
-        assert terminated.any() == (step == cfg.episode_length - 1)
-    assert info["final_info"]["is_success"].dtype == bool
-    vec.close()
+    assert MikasaEnv().episode_length == 25
+    check_vector_env_rollout("mikasa", {"observation.state": (2, 25), "observation.environment_state": (2, 12)})
 
 
 @pytest.mark.slow
