@@ -27,7 +27,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from lerobot_vpwem.envs.collect import collect_dataset
-from lerobot_vpwem.experiment import EVAL_SEED, lerobot_eval, lerobot_train, machine
+from lerobot_vpwem.experiment import CUE_RECALL_CPU_FLAGS, EVAL_SEED, lerobot_eval, lerobot_train, machine
 
 VARIANTS = {
     "DP-VPWEM": [],
@@ -40,19 +40,7 @@ PRESETS = {
         "episodes": 60,
         "steps": 1500,
         "batch_size": 32,
-        "policy": [
-            "--policy.dim_model=64",
-            "--policy.denoiser_layers=2",
-            "--policy.compressor_heads=4",
-            "--policy.max_history_frames=20",
-            "--policy.subsample_ratio=2",
-            "--policy.num_train_timesteps=20",
-            "--policy.n_action_steps=4",
-            "--policy.memory_dropout=0.1",
-            "--policy.optimizer_lr=1e-3",
-            "--policy.scheduler_warmup_steps=20",
-            "--policy.ema_decay=0.99",
-        ],
+        "policy": [*CUE_RECALL_CPU_FLAGS, "--policy.max_history_frames=20", "--policy.subsample_ratio=2"],
     },
     "reacher_memory": {
         "episodes": 100,

@@ -14,6 +14,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 import baselines  # noqa: E402
+import baselines_cue_recall  # noqa: E402
 import mikasa_memory  # noqa: E402
 import runner  # noqa: E402
 
@@ -62,6 +63,10 @@ def test_benchmark_tables_have_the_rows_the_issues_ask_for():
     ]
     # Episode length = cue + gap + 20 steps: the history covers the whole episode.
     assert "--policy.max_history_frames=55" in mikasa_memory.TASKS["gap30"].policy_flags
+    cue_recall = baselines_cue_recall.TASK
+    assert baselines_cue_recall.BENCHMARK.variants[cue_recall.name] == baselines.ROWS[:-1]  # all but diffusion
+    # No working-memory window of the table (L <= 32) reaches back from the go step to the cue.
+    assert cue_recall.env["go_step"] - 32 >= cue_recall.env["cue_steps"]
 
 
 def _benchmark(script: str, out: Path, *args: str) -> dict:
@@ -95,6 +100,14 @@ def test_baselines_benchmark_trains_lerobot_diffusion_and_long_context_dp_on_the
     runs = json.loads((tmp_path / "results.json").read_text())["runs"]
     assert {r["policy_type"] for r in runs} == {"diffusion", "vpwem"}
     assert len({r["dataset"] for r in runs}) == 1
+
+
+def test_cue_recall_baselines_benchmark_runs_mail_vpwem_and_dp_ptp_on_the_same_data(tmp_path):
+    summary = _benchmark("baselines_cue_recall.py", tmp_path, "--variants", "MaIL-VPWEM,DP-PTP (L=8)")
+    assert {r["variant"] for r in summary["rows"]} == {"MaIL-VPWEM", "DP-PTP (L=8)"}
+    runs = json.loads((tmp_path / "results.json").read_text())["runs"]
+    assert {r["policy_type"] for r in runs} == {"mail_vpwem", "vpwem"} and len({r["dataset"] for r in runs}) == 1
+    assert "--policy.ptp_num_samples=4" in next(r["flags"] for r in runs if r["variant"] == "DP-PTP (L=8)")
 
 
 def test_an_unknown_variant_name_is_refused_before_any_work(tmp_path):

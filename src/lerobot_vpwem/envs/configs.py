@@ -66,7 +66,6 @@ class CueRecallEnv(_TaskKnobsEnv):
         )
 
 
-
 @EnvConfig.register_subclass("reacher_memory")
 @dataclass
 class ReacherMemoryEnv(_TaskKnobsEnv):
@@ -88,7 +87,6 @@ class ReacherMemoryEnv(_TaskKnobsEnv):
         self.features = _features(
             len(reacher_memory.STATE_NAMES), 2, self.obs_type, self.observation_height, self.observation_width
         )
-
 
 
 def _mikasa_features_map() -> dict[str, str]:
