@@ -122,7 +122,7 @@ def run(
             continue
         dataset = _dataset(task, budget, out, results)
         results_path.write_text(json.dumps(results, indent=2))
-        run_dir = out / task.name / f"{variant.slug}_seed{seed}"
+        run_dir = out / task.name / f"{variant.slug}_seed{seed}_steps{budget.steps}"  # --steps runs do not clash
         flags = [*variant.all_flags(base_flags, task), *budget.flags]
         checkpoint, train_s = lerobot_train(
             dataset, run_dir / "train", budget.steps, budget.batch_size, seed, flags, policy_type=variant.policy_type
