@@ -18,6 +18,8 @@ import baselines_cue_recall  # noqa: E402
 import mikasa_memory  # noqa: E402
 import runner  # noqa: E402
 
+from lerobot_vpwem.experiment import CUE_RECALL_CPU_FLAGS  # noqa: E402
+
 
 def _run(task: str, variant: str, seed: int, success: float, steps: int = 100) -> dict:
     return {"task": task, "variant": variant, "seed": seed, "steps": steps, "success": success,
@@ -102,12 +104,14 @@ def test_baselines_benchmark_trains_lerobot_diffusion_and_long_context_dp_on_the
     assert len({r["dataset"] for r in runs}) == 1
 
 
-def test_cue_recall_baselines_benchmark_runs_mail_vpwem_and_dp_ptp_on_the_same_data(tmp_path):
-    summary = _benchmark("baselines_cue_recall.py", tmp_path, "--variants", "MaIL-VPWEM,DP-PTP (L=8)")
-    assert {r["variant"] for r in summary["rows"]} == {"MaIL-VPWEM", "DP-PTP (L=8)"}
-    runs = json.loads((tmp_path / "results.json").read_text())["runs"]
-    assert {r["policy_type"] for r in runs} == {"mail_vpwem", "vpwem"} and len({r["dataset"] for r in runs}) == 1
-    assert "--policy.ptp_num_samples=4" in next(r["flags"] for r in runs if r["variant"] == "DP-PTP (L=8)")
+def test_cue_recall_baselines_benchmark_runs_end_to_end(tmp_path):
+    # One row keeps it short; MaIL's CLI path is covered by test_mail_vpwem.py, PTP selection by test_policy.py.
+    summary = _benchmark("baselines_cue_recall.py", tmp_path, "--variants", "DP-PTP (L=8)")
+    assert [(r["task"], r["variant"]) for r in summary["rows"]] == [("cue_recall_delay38", "DP-PTP (L=8)")]
+    (run,) = json.loads((tmp_path / "results.json").read_text())["runs"]
+    assert run["flags"][: len(CUE_RECALL_CPU_FLAGS)] == list(CUE_RECALL_CPU_FLAGS)
+    assert "--policy.ptp_num_samples=4" in run["flags"]
+    assert (tmp_path / "cue_recall_delay38" / "dp_ptp_l_8_seed1_steps4" / "eval.log").is_file()
 
 
 def test_an_unknown_variant_name_is_refused_before_any_work(tmp_path):
