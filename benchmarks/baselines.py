@@ -56,7 +56,8 @@ ROWS = [
     ),
 ]
 # LeRobot's diffusion needs an image or `observation.environment_state`; the Reacher task has only a state.
-VARIANTS = {"gap30": ROWS, "reacher": [row for row in ROWS if row.policy_type != "diffusion"]}
+ROWS_WITHOUT_DIFFUSION = [row for row in ROWS if row.policy_type != "diffusion"]
+VARIANTS = {"gap30": ROWS, "reacher": ROWS_WITHOUT_DIFFUSION}
 
 
 BENCHMARK = runner.Benchmark(

@@ -3,7 +3,7 @@
 The rows of ``baselines.py`` except LeRobot's ``diffusion`` (DP at L = 2, 8, 32, DP-PTP, MaIL, MaIL-VPWEM,
 DP-VPWEM), on the main demo's pointer task stretched so that no working-memory window in the table reaches
 the cue: the target is shown for the first 2 of 50 steps and the pointer must move to it from step 40 on. At
-step 40 even the L = 32 window starts at step 9, so every memory-less row is at chance (1/3).
+step 40 even the L = 32 window starts at step 9, so no memory-less row can do better than chance (1/3).
 
 LeRobot's ``diffusion`` cannot train on this task: LeRobotDataset stores a feature of shape (1,) as a
 scalar, so the 1-D pointer action comes back as (B, T) without its last axis and its U-Net fails on the
@@ -34,7 +34,6 @@ BUDGETS = {
     "full": Budget(episodes=200, steps=10000, batch_size=64, seeds=(1, 2, 3), eval_episodes=100),
 }
 
-ROWS = [row for row in baselines.ROWS if row.policy_type != "diffusion"]
 TASK = Task(
     "cue_recall_delay38",
     "cue_recall",
@@ -55,7 +54,7 @@ BENCHMARK = runner.Benchmark(
     default_out="outputs/bench_baselines_cue_recall",
     budgets=BUDGETS,
     tasks={TASK.name: TASK},
-    variants={TASK.name: ROWS},
+    variants={TASK.name: baselines.ROWS_WITHOUT_DIFFUSION},
     base_flags=CUE_RECALL_CPU_FLAGS,
     chance=1 / 3,
 )

@@ -206,4 +206,3 @@ def check_vector_env_rollout(env_type: str, expected: dict[str, tuple], **env_kw
         assert terminated.any() == (step == cfg.episode_length - 1)
     assert info["final_info"]["is_success"].dtype == bool
     vec.close()
-
