@@ -1,9 +1,10 @@
 """The baselines table on a CPU-sized memory task: CueRecall with a 38-step cue-to-go delay.
 
 The rows of ``baselines.py`` except LeRobot's ``diffusion`` (DP at L = 2, 8, 32, DP-PTP, MaIL, MaIL-VPWEM,
-DP-VPWEM), on the main demo's pointer task stretched so that no working-memory window in the table reaches
-the cue: the target is shown for the first 2 of 50 steps and the pointer must move to it from step 40 on. At
-step 40 even the L = 32 window starts at step 9, so no memory-less row can do better than chance (1/3).
+DP-VPWEM) and a memory-dropout ablation of DP-VPWEM, on the main demo's pointer task stretched so that no
+working-memory window in the table reaches the cue: the target is shown for the first 2 of 50 steps and the
+pointer must move to it from step 40 on. At step 40 even the L = 32 window starts at step 9, so no
+memory-less row can do better than chance (1/3).
 
 LeRobot's ``diffusion`` cannot train on this task: LeRobotDataset stores a feature of shape (1,) as a
 scalar, so the 1-D pointer action comes back as (B, T) without its last axis and its U-Net fails on the
@@ -24,7 +25,7 @@ from __future__ import annotations
 
 import baselines
 import runner
-from runner import Budget, Task
+from runner import Budget, Task, Variant
 
 from lerobot_vpwem.experiment import CUE_RECALL_CPU_FLAGS
 
@@ -48,13 +49,17 @@ TASK = Task(
     ),
 )
 
+# Ablation: DP-VPWEM without whole-set memory dropout (0.1 in the CPU flags, 0.3 in the paper), which tests
+# whether that dropout is what makes DP-VPWEM fail on some seeds of this task (README, "baselines on CueRecall").
+NO_MEMORY_DROPOUT = Variant("DP-VPWEM (memory dropout 0)", ("--policy.memory_dropout=0",))
+
 BENCHMARK = runner.Benchmark(
     title="Baselines vs DP-VPWEM / MaIL-VPWEM on CueRecall (delay 38)",
     description=__doc__,
     default_out="outputs/bench_baselines_cue_recall",
     budgets=BUDGETS,
     tasks={TASK.name: TASK},
-    variants={TASK.name: baselines.ROWS_WITHOUT_DIFFUSION},
+    variants={TASK.name: [*baselines.ROWS_WITHOUT_DIFFUSION, NO_MEMORY_DROPOUT]},
     base_flags=CUE_RECALL_CPU_FLAGS,
     chance=1 / 3,
 )

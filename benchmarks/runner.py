@@ -78,6 +78,9 @@ def parse_args(description: str, budgets: dict[str, Budget], tasks: dict[str, Ta
     parser.add_argument("--episodes", type=int, default=None, help="override the budget's demo count")
     parser.add_argument("--eval-episodes", type=int, default=None)
     parser.add_argument("--out", type=Path, default=Path(default_out))
+    parser.add_argument(
+        "--keep-checkpoints", action="store_true", help="keep each run's final checkpoint (e.g. for memory_probe.py)"
+    )
     args = parser.parse_args()
     budget = budgets[args.budget]
     args.budget_spec = replace(
@@ -145,7 +148,8 @@ def run(
             }
         )
         results_path.write_text(json.dumps(results, indent=2))
-        shutil.rmtree(run_dir / "train" / "checkpoints", ignore_errors=True)  # keep logs, not weights
+        if not args.keep_checkpoints:
+            shutil.rmtree(run_dir / "train" / "checkpoints", ignore_errors=True)  # keep logs, not weights
     results["setup"] = {
         "command": "python " + " ".join(sys.argv),
         "budget": asdict(budget),

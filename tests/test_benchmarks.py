@@ -8,17 +8,22 @@ import sys
 from pathlib import Path
 
 import pytest
-from helpers import mikasa_skip_reason
+import torch
+from helpers import mikasa_skip_reason, tiny_config
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.policies.factory import make_pre_post_processors
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 import baselines  # noqa: E402
 import baselines_cue_recall  # noqa: E402
+import memory_probe  # noqa: E402
 import mikasa_memory  # noqa: E402
 import runner  # noqa: E402
 
 from lerobot_vpwem.experiment import CUE_RECALL_CPU_FLAGS  # noqa: E402
+from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy  # noqa: E402
 
 
 def _run(task: str, variant: str, seed: int, success: float, steps: int = 100) -> dict:
@@ -66,7 +71,9 @@ def test_benchmark_tables_have_the_rows_the_issues_ask_for():
     # Episode length = cue + gap + 20 steps: the history covers the whole episode.
     assert "--policy.max_history_frames=55" in mikasa_memory.TASKS["gap30"].policy_flags
     cue_recall = baselines_cue_recall.TASK
-    assert baselines_cue_recall.BENCHMARK.variants[cue_recall.name] == baselines.ROWS[:-1]  # all but diffusion
+    assert baselines_cue_recall.BENCHMARK.variants[cue_recall.name] == [  # all but diffusion, and the ablation
+        *baselines.ROWS[:-1], baselines_cue_recall.NO_MEMORY_DROPOUT,
+    ]
     # No working-memory window of the table (L <= 32) reaches back from the go step to the cue.
     assert cue_recall.env["go_step"] - 32 >= cue_recall.env["cue_steps"]
 
@@ -89,6 +96,7 @@ def test_mikasa_benchmark_runs_end_to_end_and_resumes(tmp_path):
     assert all(r["eval_episodes"] == 2 and 0.0 <= r["success_mean"] <= 1.0 for r in summary["rows"])
     runs = json.loads((tmp_path / "results.json").read_text())["runs"]
     assert runs[0]["flags"][: len(mikasa_memory.BASE_FLAGS)] == list(mikasa_memory.BASE_FLAGS)
+    assert not (tmp_path / "stock" / "dp_vpwem_seed1_steps4" / "train" / "checkpoints").exists()  # logs only
     # A rerun finds every run done: nothing is retrained.
     _benchmark("mikasa_memory.py", tmp_path, "--tasks", "stock")
     assert json.loads((tmp_path / "results.json").read_text())["runs"] == runs
@@ -106,12 +114,14 @@ def test_baselines_benchmark_trains_lerobot_diffusion_and_long_context_dp_on_the
 
 def test_cue_recall_baselines_benchmark_runs_end_to_end(tmp_path):
     # One row keeps it short; MaIL's CLI path is covered by test_mail_vpwem.py, PTP selection by test_policy.py.
-    summary = _benchmark("baselines_cue_recall.py", tmp_path, "--variants", "DP-PTP (L=8)")
+    summary = _benchmark("baselines_cue_recall.py", tmp_path, "--variants", "DP-PTP (L=8)", "--keep-checkpoints")
     assert [(r["task"], r["variant"]) for r in summary["rows"]] == [("cue_recall_delay38", "DP-PTP (L=8)")]
     (run,) = json.loads((tmp_path / "results.json").read_text())["runs"]
     assert run["flags"][: len(CUE_RECALL_CPU_FLAGS)] == list(CUE_RECALL_CPU_FLAGS)
     assert "--policy.ptp_num_samples=4" in run["flags"]
-    assert (tmp_path / "cue_recall_delay38" / "dp_ptp_l_8_seed1_steps4" / "eval.log").is_file()
+    run_dir = tmp_path / "cue_recall_delay38" / "dp_ptp_l_8_seed1_steps4"
+    assert (run_dir / "eval.log").is_file()
+    assert (run_dir / "train" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
 
 
 def test_an_unknown_variant_name_is_refused_before_any_work(tmp_path):
@@ -121,3 +131,46 @@ def test_an_unknown_variant_name_is_refused_before_any_work(tmp_path):
     with pytest.raises(SystemExit, match=r"unknown variant\(s\) \['DP \(memroy off\)'\]"):
         runner.run(args, mikasa_memory.TASKS, mikasa_memory.VARIANTS, mikasa_memory.BASE_FLAGS, "t")
     assert not (tmp_path / "data").exists()
+
+
+def test_memory_probe_separation_is_leave_one_out_nearest_centroid_and_relative_shift():
+    labels = torch.tensor([0, 0, 1, 1, 2, 2])
+    centres = torch.tensor([[0.0, 10.0], [10.0, 0.0], [0.0, -10.0]])
+    accuracy, shift = memory_probe.separation(centres[labels] + 0.1 * torch.randn(6, 2), labels)
+    assert accuracy == 1.0 and shift > 1.0
+    # A memory the cue does not move: no shift, and the tied centroids give chance accuracy.
+    assert memory_probe.separation(torch.ones(6, 3), labels) == (pytest.approx(1 / 3), 0.0)
+    with pytest.raises(ValueError, match="at least 2 episodes"):
+        memory_probe.separation(centres[labels][:5], labels[:5])
+
+
+def _save_cue_recall_policy(path: Path, **overrides) -> None:
+    """An untrained VPWEM for CueRecall (5-D state, 1-D action) with its processors, as lerobot-train saves it."""
+    config = tiny_config(output_features={"action": PolicyFeature(FeatureType.ACTION, (1,))}, **overrides)
+    stats = {
+        "observation.state": {"min": -torch.ones(5), "max": torch.ones(5)},
+        "action": {"min": -torch.ones(1), "max": torch.ones(1)},
+    }
+    torch.manual_seed(0)
+    for part in (VpwemPolicy(config), *make_pre_post_processors(config, dataset_stats=stats)):
+        part.save_pretrained(path)
+
+
+def test_memory_probe_runs_on_a_saved_checkpoint(tmp_path):
+    _save_cue_recall_policy(tmp_path / "model")
+    args = ["--policy-path", str(tmp_path / "model"), "--cue-steps", "1", "--go-step", "8", "--episode-length", "10",
+            "--episodes-per-target", "2", "--every", "3", "--hold-still", "--out", str(tmp_path / "probe")]
+    assert memory_probe.main(args) == 0
+    result = json.loads((tmp_path / "probe" / "probe.json").read_text())
+    # L = 2, one push per 3 frames: frame 0 is pushed at step 2.
+    assert [(r["step"], r["frames_pushed"]) for r in result["rows"]] == [(0, 0), (3, 1), (6, 2), (7, 2), (9, 3)]
+    assert result["rows"][0]["cue_shift"] == 0.0  # nothing pushed yet: the memory is the same learned constant
+    assert result["rows"][1]["cue_shift"] > 0.0  # the pushed cue frame moves even an untrained memory
+    assert len(result["success_per_target"]) == 3 and result["setup"]["hold_still"] is True
+    assert "| 9 | 3 |" in (tmp_path / "probe" / "probe.md").read_text()
+
+
+def test_memory_probe_refuses_a_policy_without_episodic_memory(tmp_path):
+    _save_cue_recall_policy(tmp_path / "model", use_episodic_memory=False)
+    with pytest.raises(SystemExit, match="without episodic memory"):
+        memory_probe.load_policy(tmp_path / "model")

@@ -101,9 +101,10 @@ def test_select_action_queue_and_reset(policy_cls, extra):
     actions = [policy.select_action(frame()) for _ in range(9)]
     assert all(a.shape == (2, ACTION_DIM) for a in actions)
     assert int(policy._memory.step[0]) == 8
+    assert policy.episodic_memory.shape == (2, policy.config.n_memory_tokens, policy.config.dim_model)
     assert policy.predict_action_chunk(frame()).shape == (2, 4, ACTION_DIM)
     policy.reset()
-    assert policy._memory is None and len(policy._action_queue) == 0
+    assert policy._memory is None and len(policy._action_queue) == 0 and policy.episodic_memory is None
 
 
 def test_per_step_state_size_is_constant():

@@ -131,6 +131,14 @@ class VpwemPolicy(PreTrainedPolicy):
         self._executed: Tensor | None = None  # (B, L-1, A) last actions returned, oldest first (PTP scoring)
 
     @property
+    def episodic_memory(self) -> Tensor | None:
+        """(B, M, D) episodic memory of the running episodes after the latest observed frame, as the denoiser
+        reads it; None before the first frame or without episodic memory. For probes (``benchmarks/``)."""
+        if self._memory is None or self._memory.compressor is None:
+            return None
+        return self._memory.compressor.memory
+
+    @property
     def inference_model(self) -> VpwemModel:
         """The EMA weights when EMA is on: what select_action and evaluation use."""
         return self.ema.model if self.ema is not None else self.model
