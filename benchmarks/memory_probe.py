@@ -57,9 +57,9 @@ def separation(features: Tensor, labels: Tensor) -> tuple[float, float]:
 def load_policy(path: Path):
     """Any VPWEM-family checkpoint written by lerobot-train, with its pre/post-processors."""
     config = PreTrainedConfig.from_pretrained(path)
-    policy = get_policy_class(config.type).from_pretrained(path)
     if not getattr(config, "use_episodic_memory", False):
         raise SystemExit(f"{path} is a {config.type!r} policy without episodic memory: there is nothing to probe.")
+    policy = get_policy_class(config.type).from_pretrained(path)
     preprocessor, postprocessor = make_pre_post_processors(config, pretrained_path=str(path))
     policy.eval()
     return policy, preprocessor, postprocessor
