@@ -44,7 +44,7 @@ def tiny_config(images: bool = False, config_cls: type[VpwemConfig] = VpwemConfi
 def tiny_policy(seed: int = 0, fps: int = 10, policy_cls: type[VpwemPolicy] = VpwemPolicy, **overrides) -> VpwemPolicy:
     torch.manual_seed(seed)
     policy = policy_cls(tiny_config(config_cls=policy_cls.config_class, **overrides))
-    policy.dataset_fps = fps
+    policy.config.dataset_fps = fps
     return policy
 
 

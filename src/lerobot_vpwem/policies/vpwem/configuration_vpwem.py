@@ -15,6 +15,9 @@ SUMMARY_CACHE_MODES = ("output", "input")
 MEMORY_FRAME_CHOICES = ("random", "first")
 HISTORY_SAMPLINGS = ("strided", "dense")
 NOISE_SCHEDULERS = ("DDPM", "DDIM")
+# History that stock `lerobot-train` fetches per end-to-end sample when `max_history_frames` is None: it builds
+# the dataset's delta windows before the policy sees the dataset, so it cannot know the longest episode.
+DELTA_WINDOW_HISTORY = 128
 
 
 @PreTrainedConfig.register_subclass("vpwem")
@@ -34,14 +37,32 @@ class VpwemConfig(PreTrainedConfig):
     n_obs_steps: int = 2  # L: working-memory window
     chunk_size: int = 8  # H: future actions predicted per decision
     n_action_steps: int = 8  # actions executed per decision (<= chunk_size)
-    # Longest history (in frames, current frame included) a training sample carries. Frames older than
-    # this are cut, so set it to the longest episode to train on whole-episode histories.
-    max_history_frames: int = 128
+    # Longest history (in frames, current frame included) a training sample carries; older frames are cut.
+    # None: whole episodes. With the embedding store (two-stage training) and with `lerobot-vpwem-train` that
+    # is the dataset's longest episode; stock `lerobot-train` fetches end-to-end histories through LeRobot's
+    # delta windows before the policy sees the dataset, so there None means DELTA_WINDOW_HISTORY frames, and the
+    # policy warns when that cuts the dataset's episodes.
+    max_history_frames: int | None = None
     # How a training sample gets its memory frames from the dataset (see `history.py`):
     # "strided": fetch only every `subsample_ratio`-th frame before the window (t-L, t-L-r, ...): one frame
     #   per segment at a per-sample phase, `subsample_ratio` times cheaper to load than "dense";
     # "dense": fetch every frame and pick one per segment with `memory_frame_choice`.
     history_sampling: str = "strided"
+    # Frame rate of the training dataset (set from the dataset at training time and saved with the checkpoint):
+    # training samples locate themselves in their episode from `timestamp * dataset_fps`.
+    dataset_fps: float | None = None
+
+    # --- Two-stage training (frozen encoder + embedding store) -------------------------------------
+    # Stage 2: path to a stage-1 checkpoint (`.../pretrained_model`, e.g. a `use_episodic_memory=false` run).
+    # Its EMA encoder is loaded and frozen (eval mode: centre crop, no gradient) and its observation
+    # normalisation is reused; the stage-2 checkpoint carries the encoder, so evaluation needs only it.
+    frozen_encoder_path: str | None = None
+    # With a frozen encoder, encode every dataset frame once into an on-disk embedding store and gather
+    # training histories from it by the frames' global `index` (no camera frame decoded per sample).
+    # False: encode the delta-window histories on the fly (same loss, for checks and tiny datasets).
+    use_embedding_store: bool = True
+    # Where stores live (one folder per dataset x encoder); None: $VPWEM_CACHE or ~/.cache/lerobot-vpwem/embeddings.
+    embedding_store_dir: str | None = None
 
     # --- Observation encoder ---------------------------------------------------------------------
     dim_model: int = 256  # D: one embedding per frame, shared by all modules
@@ -131,7 +152,7 @@ class VpwemConfig(PreTrainedConfig):
             f"`n_action_steps` ({self.n_action_steps}) must be in [1, chunk_size={self.chunk_size}].",
         )
         _require(
-            self.max_history_frames >= self.n_obs_steps,
+            self.max_history_frames is None or self.max_history_frames >= self.n_obs_steps,
             f"`max_history_frames` ({self.max_history_frames}) must be >= n_obs_steps ({self.n_obs_steps}).",
         )
         _require(self.subsample_ratio >= 1, f"`subsample_ratio` must be >= 1, got {self.subsample_ratio}.")
@@ -167,11 +188,25 @@ class VpwemConfig(PreTrainedConfig):
         return self.n_obs_steps - 1 + self.chunk_size
 
     @property
+    def uses_embedding_store(self) -> bool:
+        """Training histories come from the frozen encoder's embedding store, not from delta windows."""
+        return self.frozen_encoder_path is not None and self.use_embedding_store
+
+    @property
+    def delta_window_history(self) -> int:
+        """History frames a delta-window training sample fetches (the cap, or DELTA_WINDOW_HISTORY)."""
+        return self.max_history_frames if self.max_history_frames is not None else DELTA_WINDOW_HISTORY
+
+    @property
     def max_memory_frames(self) -> int:
-        """Memory slots of one training sample: the frames it can push into the compressor."""
+        """Memory slots of one delta-window training sample: the frames it can push into the compressor."""
+        return self.memory_slots(self.delta_window_history)
+
+    def memory_slots(self, history_frames: int) -> int:
+        """Memory slots a sample with ``history_frames`` frames of history (current frame included) needs."""
         if not self.use_episodic_memory:
             return 0
-        span = self.max_history_frames - self.n_obs_steps  # out-of-window frames a sample can see
+        span = history_frames - self.n_obs_steps  # out-of-window frames a sample can see
         if self.history_sampling == "strided":
             return (span - 1) // self.subsample_ratio + 1 if span > 0 else 0
         # A span cut mid-segment touches at most ceil(span / ratio) + 1 segments.
@@ -179,17 +214,19 @@ class VpwemConfig(PreTrainedConfig):
 
     # --- LeRobot contract -------------------------------------------------------------------------
     @property
-    def observation_delta_indices(self) -> list[int]:
+    def observation_delta_indices(self) -> list[int] | None:
         """Working window (1-L .. 0) plus the memory candidates; the same offsets for every obs key.
 
         The memory-off baseline only needs the window. VPWEM needs the (capped) history because the frames
         it pushes depend on where the sample sits in its episode.
         """
         window = list(range(1 - self.n_obs_steps, 1))
+        if self.uses_embedding_store:
+            return None  # the store holds every frame's embedding; the batch keeps the current frame for a check
         if not self.use_episodic_memory:
             return window
         if self.history_sampling == "dense":
-            return list(range(-(self.max_history_frames - 1), 1))
+            return list(range(-(self.delta_window_history - 1), 1))
         strided = [-self.n_obs_steps - j * self.subsample_ratio for j in range(self.max_memory_frames)]
         return sorted(strided) + window
 
@@ -228,9 +265,12 @@ class VpwemConfig(PreTrainedConfig):
                 raise ValueError(f"Image feature `{key}` must be (C, H, W), got shape {ft.shape}.")
         if self.image_features:
             shapes = {key: tuple(ft.shape) for key, ft in self.image_features.items()}
-            if len(set(shapes.values())) > 1:
+            if len({shape[0] for shape in shapes.values()}) > 1:
+                raise ValueError(f"All cameras must have the same number of channels: {shapes}.")
+            if self.resize_shape is None and len(set(shapes.values())) > 1:
                 raise ValueError(
-                    f"All cameras must share one shape (resize them in the dataset or set `resize_shape`): {shapes}."
+                    f"Cameras of different shapes {shapes}: set `--policy.resize_shape=[H,W]` (every camera is "
+                    "resized to it before the crop), or resize them in the dataset."
                 )
             channels, height, width = next(iter(shapes.values()))
             if self.resize_shape is not None:

@@ -1,15 +1,18 @@
 """DP-VPWEM policy: diffusion action chunks conditioned on working memory and a compressed episodic memory.
 
-Training (``forward``) sees one dense, capped history per sample (see ``configuration_vpwem``), picks the
-memory frames the compressor would have been pushed by then (``history.select_memory_frames``), and runs
-the recurrence with gradient only through its last pass. Inference (``select_action``) keeps the same caches
+Training (``forward``) gets each sample's history either from LeRobot's delta windows (end to end) or, with a
+frozen stage-1 encoder, from the embedding store by the frames' global ``index`` (two-stage); either way it
+picks the memory frames the compressor would have been pushed by then (``history.py``) and runs the
+recurrence with gradient only through its last pass. Inference (``select_action``) keeps the same caches
 per batch row and pushes the same frames at the same episode indices, one frame at a time.
 """
 
 from __future__ import annotations
 
+import logging
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F  # noqa: N812
@@ -24,7 +27,14 @@ from lerobot_vpwem.nn.denoiser import CausalTransformerDenoiser, MemoryCondition
 from lerobot_vpwem.nn.ema import ExponentialMovingAverage
 from lerobot_vpwem.nn.encoder import ObservationEncoder
 from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig
-from lerobot_vpwem.policies.vpwem.history import select_memory_frames, strided_memory_frames
+from lerobot_vpwem.policies.vpwem.embedding_store import (
+    EmbeddingStore,
+    default_store_dir,
+    load_or_build_store,
+    store_key,
+)
+from lerobot_vpwem.policies.vpwem.history import MemoryFrames, select_memory_frames, strided_memory_frames
+from lerobot_vpwem.policies.vpwem.two_stage import load_frozen_encoder, load_stage1_normalizer
 from lerobot_vpwem.policies.vpwem.validation import (
     check_dataset_meta,
     check_frame_batch,
@@ -39,6 +49,9 @@ class VpwemModel(nn.Module):
     def __init__(self, config: VpwemConfig):
         super().__init__()
         self.encoder = ObservationEncoder(config)
+        self.encoder_frozen = config.frozen_encoder_path is not None
+        if self.encoder_frozen:
+            self.encoder.requires_grad_(False)
         self.compressor = (
             ContextualMemoryCompressor(
                 dim=config.dim_model,
@@ -64,6 +77,13 @@ class VpwemModel(nn.Module):
             n_memory_tokens=config.n_memory_tokens if config.use_episodic_memory else 0,
             dim=config.dim_model,
         )
+
+    def train(self, mode: bool = True) -> VpwemModel:
+        """A frozen encoder stays in eval mode (centre crop, fixed statistics) while the rest trains."""
+        super().train(mode)
+        if self.encoder_frozen:
+            self.encoder.eval()
+        return self
 
     def make_denoiser(self, config: VpwemConfig) -> MemoryConditionedDenoiser:
         """The noise predictor; the one part a policy variant swaps (e.g. MaIL's Mamba in ``mail_vpwem``)."""
@@ -109,16 +129,21 @@ class VpwemPolicy(PreTrainedPolicy):
         check_dataset_meta(dataset_meta)
         self.config = config
         self.model = self.model_class(config)
+        self._dataset_meta = dataset_meta
+        self._store: EmbeddingStore | None = None
+        self._store_checked = False
+        if dataset_meta is not None:  # training: a stage-1 encoder and the dataset's frame rate
+            config.dataset_fps = dataset_meta.fps
+            if config.frozen_encoder_path is not None and config.pretrained_path is None:
+                load_frozen_encoder(self.model.encoder, config.frozen_encoder_path)
+            _warn_if_history_is_cut(config, dataset_meta)
         self.ema = ExponentialMovingAverage(self.model, config.ema_decay, config.ema_warmup) if config.use_ema else None
         self.noise_scheduler = make_noise_scheduler(config)
-        # Training samples locate themselves in their episode from `timestamp * fps` (LeRobot's processors
-        # keep `timestamp` but drop `frame_index`); inference counts steps itself and needs no fps.
-        self.dataset_fps = dataset_meta.fps if dataset_meta is not None else None
         self.reset()
 
     # --- LeRobot hooks ---------------------------------------------------------------------------------
     def get_optim_params(self):
-        return self.model.parameters()
+        return [p for p in self.model.parameters() if p.requires_grad]  # a frozen encoder has none
 
     def update(self) -> None:
         """Called by lerobot-train after every optimiser step."""
@@ -157,6 +182,8 @@ class VpwemPolicy(PreTrainedPolicy):
 
     def encode_history(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None, dict]:
         """Working memory (B, L, D) and episodic memory (B, M, D) (None when off) of a training batch."""
+        if self.config.uses_embedding_store:
+            return self._history_from_store(batch)
         config, encoder = self.config, self.model.encoder
         history = {key: batch[key] for key in encoder.input_keys}  # key -> (B, T, ...)
         batch_size, history_len = batch[encoder.input_keys[0]].shape[:2]
@@ -168,16 +195,96 @@ class VpwemPolicy(PreTrainedPolicy):
 
         is_pad = history_padding(batch)  # (B, T)
         current = self._current_frame_index(batch, is_pad)
-        if config.history_sampling == "strided":
-            frames = strided_memory_frames(current, config.max_memory_frames, n_obs, config.subsample_ratio)
-        else:
-            frames = select_memory_frames(
-                current, history_len, n_obs, config.subsample_ratio, config.max_memory_frames, config.memory_frame_choice
-            )
+        frames = self._memory_schedule(current, config.delta_window_history)
         with torch.no_grad():  # cached frames are detached anyway: no graph through the encoder
             memory_frames = self._encode_memory_frames(history, frames.positions, frames.valid)
         episodic = self.model.compressor(memory_frames, frames.timesteps, frames.valid)
         return working, episodic, {"memory_frames": frames.valid.sum(1).float().mean().item()}
+
+    def _memory_schedule(self, current: Tensor, history_frames: int) -> MemoryFrames:
+        """The frames each sample (episode frame index ``current`` (B,)) has pushed, within ``history_frames``
+        frames of history; ``positions`` index a delta-window history of that length."""
+        config = self.config
+        n_slots = config.memory_slots(history_frames)
+        if config.history_sampling == "strided":
+            return strided_memory_frames(current, n_slots, config.n_obs_steps, config.subsample_ratio)
+        return select_memory_frames(
+            current, history_frames, config.n_obs_steps, config.subsample_ratio, n_slots, config.memory_frame_choice
+        )
+
+    # --- two-stage training: histories from the embedding store ----------------------------------------
+    def embedding_store(self) -> EmbeddingStore:
+        """The frozen encoder's embedding store of the training dataset, built on first use (a method, not a
+        property: nn.Module would turn an AttributeError raised while building it into a missing attribute)."""
+        if self._store is None:
+            self._store = self._load_store()
+        return self._store
+
+    def _load_store(self) -> EmbeddingStore:
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+        from lerobot.processor import TransitionKey, create_transition
+
+        meta, config = self._dataset_meta, self.config
+        if meta is None:
+            raise ValueError(
+                "Training with the embedding store needs the dataset: build the policy with `dataset_meta` "
+                "(lerobot-train does), or set `--policy.use_embedding_store=false`."
+            )
+        encoder, keys = self.model.encoder, self.model.encoder.input_keys
+        normalizer = load_stage1_normalizer(config.frozen_encoder_path)
+        geometry = {"keys": keys, "crop_shape": config.crop_shape, "resize_shape": config.resize_shape}
+        key = store_key(meta, encoder, {k: normalizer.stats[k] for k in keys if k in normalizer.stats}, geometry)
+        device = next(encoder.parameters()).device
+
+        def normalize(raw: dict[str, Tensor]) -> dict[str, Tensor]:
+            return normalizer(create_transition(observation=raw))[TransitionKey.OBSERVATION]
+
+        def encode(observation: dict[str, Tensor]) -> Tensor:
+            was_training = encoder.training
+            encoder.eval()
+            try:
+                return encoder({k: v.to(device) for k, v in observation.items()})
+            finally:
+                encoder.train(was_training)
+
+        dataset = LeRobotDataset(meta.repo_id, root=meta.root)
+        root = Path(config.embedding_store_dir) if config.embedding_store_dir else default_store_dir()
+        return load_or_build_store(dataset, encode, normalize, keys, config.dim_model, key, root)
+
+    def _history_from_store(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None, dict]:
+        """Working and episodic memory gathered from the store: no frame is decoded or encoded here."""
+        config, store = self.config, self.embedding_store()
+        index = batch["index"].long()  # (B,) global frame index of each sample's current frame
+        self._check_store_against_batch(store, batch, index)
+        rows, _ = store.bounds.query(index.cpu(), torch.arange(1 - config.n_obs_steps, 1))
+        working = store.gather(rows.to(index.device))  # (B, L, D), first-frame padding at episode starts
+        if self.model.compressor is None:
+            return working, None, {}
+        current = store.bounds.frame_index(index.cpu()).to(index.device)  # (B,)
+        history = config.max_history_frames or int(current.max()) + 1  # whole episodes unless capped
+        frames = self._memory_schedule(current, history)
+        memory_rows = (index - current)[:, None] + frames.timesteps  # (B, K) global indices
+        memory_frames = store.gather(memory_rows) * frames.valid[..., None]  # (B, K, D)
+        episodic = self.model.compressor(memory_frames, frames.timesteps, frames.valid)
+        return working, episodic, {"memory_frames": frames.valid.sum(1).float().mean().item()}
+
+    def _check_store_against_batch(self, store: EmbeddingStore, batch: dict[str, Tensor], index: Tensor) -> None:
+        """Once per run: the store must give the encoder's embedding of the batch's current frames (catches a
+        store built under another normalisation than this run's preprocessor)."""
+        keys = self.model.encoder.input_keys
+        if self._store_checked or not all(key in batch for key in keys):
+            return
+        self._store_checked = True
+        with torch.no_grad():
+            fresh = self.model.encoder({key: batch[key] for key in keys})  # (B, D)
+        stored = store.gather(index)
+        error = float((fresh - stored).abs().max())
+        if error > 1e-3 * max(1.0, float(stored.abs().max())):
+            raise ValueError(
+                f"The embedding store {store.directory} disagrees with the frozen encoder on this batch (max abs "
+                f"difference {error:.3g}): the run's observation normalisation differs from the stage-1 one the store "
+                "was built with. Train stage 2 on the dataset stage 1 used, with its preprocessing flags."
+            )
 
     def _current_frame_index(self, batch: dict[str, Tensor], is_pad: Tensor) -> Tensor:
         """(B,) episode frame index of each sample's current frame.
@@ -187,8 +294,8 @@ class VpwemPolicy(PreTrainedPolicy):
         episode start. Either way it is checked against the padding flags.
         """
         offsets = torch.tensor(self.config.observation_delta_indices, device=is_pad.device)
-        if "timestamp" in batch and self.dataset_fps:
-            current = torch.round(batch["timestamp"].float() * self.dataset_fps).long()
+        if "timestamp" in batch and self.config.dataset_fps:
+            current = torch.round(batch["timestamp"].float() * self.config.dataset_fps).long()
         elif self.config.history_sampling == "dense" and not bool((~is_pad[:, 0]).any()):
             current = -offsets[0] - is_pad.sum(dim=1)
         else:
@@ -330,6 +437,28 @@ class VpwemPolicy(PreTrainedPolicy):
             prediction = model.denoiser(sample, steps, condition)
             sample = self.noise_scheduler.step(prediction, step, sample).prev_sample
         return sample
+
+
+def _warn_if_history_is_cut(config: VpwemConfig, dataset_meta) -> None:
+    """One warning when training histories are shorter than the dataset's longest episode."""
+    if not config.use_episodic_memory:
+        return
+    lengths = list(dataset_meta.episodes["length"]) if "length" in dataset_meta.episodes.column_names else []
+    longest = max(lengths) if lengths else 0
+    history = config.max_history_frames if config.uses_embedding_store else config.delta_window_history
+    if history is None or history >= longest:
+        return
+    how = (
+        "--policy.max_history_frames caps it"
+        if config.max_history_frames is not None
+        else "stock lerobot-train fetches end-to-end histories through delta windows sized before it sees the dataset"
+    )
+    logging.warning(
+        "VPWEM trains on the last %d frames of history but the dataset's longest episode has %d frames (%s): "
+        "older frames never reach the episodic memory in training. For whole episodes train in two stages "
+        "(--policy.frozen_encoder_path), use lerobot-vpwem-train, or set --policy.max_history_frames=%d.",
+        history, longest, how, longest,
+    )
 
 
 def _flatten_time(observation: dict[str, Tensor]) -> dict[str, Tensor]:

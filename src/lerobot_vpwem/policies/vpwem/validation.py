@@ -66,7 +66,14 @@ def check_training_batch(batch: dict, config, keys: list[str]) -> dict:
     Returns the batch with unit feature axes restored.
     """
     batch = _restore_unit_axis(batch, [*keys, ACTION], config)
-    history_len = len(config.observation_delta_indices)
+    if config.uses_embedding_store:  # histories come from the store by `index`; frames, if any, are current ones
+        if "index" not in batch:
+            raise ValueError(
+                "Training with the embedding store needs each sample's global frame `index` (LeRobotDataset items "
+                "carry it); keep it in the batch."
+            )
+        keys = []
+    history_len = len(config.observation_delta_indices or ())
     for key in keys:
         if key not in batch:
             raise _missing_key_error(key, keys, batch)

@@ -1,0 +1,1 @@
+"""Dataset-side helpers: LeRobot's delta-window semantics vectorised over a whole dataset held in memory."""
