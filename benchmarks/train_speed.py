@@ -30,7 +30,7 @@ import baselines_cue_recall
 import mikasa_memory
 from runner import Budget, Task, _dataset
 
-from lerobot_vpwem.experiment import BIN, machine, run_logged
+from lerobot_vpwem.experiment import lerobot_train, machine
 
 CONFIGS: dict[str, tuple[Task, Budget, tuple[str, ...]]] = {
     "mikasa_stock": (mikasa_memory.TASKS["stock"], mikasa_memory.BUDGETS["quick"], mikasa_memory.BASE_FLAGS),
@@ -40,7 +40,7 @@ CONFIGS: dict[str, tuple[Task, Budget, tuple[str, ...]]] = {
         baselines_cue_recall.CUE_RECALL_CPU_FLAGS,
     ),
 }
-ENTRY_POINTS = {"lerobot-train": ("--num_workers=1",), "lerobot-vpwem-train": ()}
+ENTRY_POINTS = ("lerobot-train", "lerobot-vpwem-train")
 LOG_LINE = re.compile(r"updt_s:([0-9.]+) data_s:([0-9.]+)")
 
 
@@ -55,27 +55,12 @@ def step_times(log: Path) -> dict:
 
 
 def train(entry: str, dataset: Path, out: Path, steps: int, batch_size: int, flags: list[str]) -> dict:
-    command = [
-        str(BIN / entry),
-        "--policy.type=vpwem",
-        f"--dataset.repo_id=local/{dataset.name}",
-        f"--dataset.root={dataset}",
-        f"--output_dir={out}",
-        f"--steps={steps}",
-        f"--batch_size={batch_size}",
-        f"--save_freq={steps}",
-        f"--log_freq={max(steps // 8, 1)}",
-        "--seed=1",
-        "--policy.device=cpu",
-        "--policy.push_to_hub=false",
-        *ENTRY_POINTS[entry],
-        *flags,
-    ]
-
-    shutil.rmtree(out, ignore_errors=True)
-    wall = run_logged(command, out.with_suffix(".log"))
+    """One run with ``entry``; ``lerobot-train`` gets the benchmarks' one loader worker, the in-memory path none."""
+    _, wall = lerobot_train(
+        dataset, out, steps, batch_size, seed=1, policy_flags=flags, entry_point=entry, log_freq=max(steps // 8, 1)
+    )
     shutil.rmtree(out / "checkpoints", ignore_errors=True)
-    return {**step_times(out.with_suffix(".log")), "wall_s": round(wall, 1), "command": " ".join(command)}
+    return {**step_times(out.with_suffix(".log")), "wall_s": round(wall, 1), "entry_point": entry}
 
 
 def main() -> None:

@@ -55,12 +55,15 @@ def lerobot_train(
     seed: int,
     policy_flags: list[str],
     policy_type: str = "vpwem",
+    entry_point: str = "lerobot-train",
+    log_freq: int = 100,
 ) -> tuple[Path, float]:
-    """Train one policy on a local dataset. Returns (final pretrained_model dir, seconds)."""
+    """Train one policy on a local dataset with ``entry_point`` (``lerobot-train`` or ``lerobot-vpwem-train``,
+    which takes the same flags). Returns (final pretrained_model dir, seconds); the log is ``out``.log."""
     shutil.rmtree(out, ignore_errors=True)
     seconds = run_logged(
         [
-            str(BIN / "lerobot-train"),
+            str(BIN / entry_point),
             f"--policy.type={policy_type}",
             f"--dataset.repo_id=local/{dataset.name}",
             f"--dataset.root={dataset}",
@@ -68,7 +71,7 @@ def lerobot_train(
             f"--steps={steps}",
             f"--batch_size={batch_size}",
             f"--save_freq={steps}",
-            "--log_freq=100",
+            f"--log_freq={log_freq}",
             "--num_workers=1",  # one loader beside the trainer: more only fight it for 2 cores
             f"--seed={seed}",
             "--policy.device=cpu",

@@ -18,7 +18,8 @@ import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 CAMERAS = ("cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist")
-JOINTS = [f"{arm}_{joint}" for arm in ("left", "right") for joint in (*(f"waist shoulder elbow forearm_roll wrist_angle wrist_rotate".split()), "gripper")]
+ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")
+JOINTS = [f"{arm}_{joint}" for arm in ("left", "right") for joint in ARM_JOINTS]
 FPS = 50
 
 
