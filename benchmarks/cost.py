@@ -169,7 +169,7 @@ def main() -> None:
 
         policy = VpwemPolicy.from_pretrained(measured["checkpoint"])
         measured["params"] = sum(p.numel() for p in policy.model.parameters())
-        measured["trainable_params"] = sum(p.numel() for p in policy.get_optim_params())
+        measured["trainable_params"] = sum(p.numel() for p in policy.trainable_parameters())
         measured["inference_s"] = inference_latency(Path(measured["checkpoint"]), (10, 100, 1000)) if row["name"] in (
             "DP L=2", "DP-VPWEM two-stage") else None
         results[row["name"]] = {**row, **measured}

@@ -14,6 +14,7 @@ import re
 import shutil
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -47,6 +48,9 @@ class Variant:
     name: str
     flags: tuple[str, ...] = ()
     policy_type: str = "vpwem"
+    # Two-stage variants: flags of the stage-1 run (same seed, data and budget, trained first); its final
+    # checkpoint is passed to this variant as `--policy.frozen_encoder_path`.
+    stage1_flags: tuple[str, ...] | None = None
 
     @property
     def slug(self) -> str:
@@ -68,7 +72,9 @@ class Budget:
     flags: tuple[str, ...] = ()  # policy flags for every run of this budget, after the variant's
 
 
-def parse_args(description: str, budgets: dict[str, Budget], tasks: dict[str, Task], default_out: str):
+def parse_args(
+    description: str, budgets: dict[str, Budget], tasks: dict[str, Task], default_out: str, trainer: str = "lerobot-train"
+):
     parser = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--budget", choices=sorted(budgets), default="quick")
     parser.add_argument("--tasks", default=",".join(tasks), help=f"comma-separated subset of {','.join(tasks)}")
@@ -80,6 +86,12 @@ def parse_args(description: str, budgets: dict[str, Budget], tasks: dict[str, Ta
     parser.add_argument("--out", type=Path, default=Path(default_out))
     parser.add_argument(
         "--keep-checkpoints", action="store_true", help="keep each run's final checkpoint (e.g. for memory_probe.py)"
+    )
+    parser.add_argument(
+        "--trainer",
+        choices=("lerobot-train", "lerobot-vpwem-train"),
+        default=trainer,
+        help="training entry point (same flags; lerobot-vpwem-train holds the dataset in memory, same losses)",
     )
     args = parser.parse_args()
     budget = budgets[args.budget]
@@ -97,9 +109,15 @@ def parse_args(description: str, budgets: dict[str, Budget], tasks: dict[str, Ta
 
 
 def run(
-    args, tasks: dict[str, Task], variants: dict[str, list[Variant]], base_flags: tuple[str, ...], title: str
+    args,
+    tasks: dict[str, Task],
+    variants: dict[str, list[Variant]],
+    base_flags: tuple[str, ...],
+    title: str,
+    after_eval: Callable[[Path, Task], dict] | None = None,
 ) -> dict:
-    """Train + evaluate every selected (task, variant, seed); returns the results dict (also on disk)."""
+    """Train + evaluate every selected (task, variant, seed); returns the results dict (also on disk).
+    ``after_eval(checkpoint, task)`` adds its entries to each run's record (e.g. a memory probe)."""
     budget: Budget = args.budget_spec
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -127,10 +145,21 @@ def run(
         results_path.write_text(json.dumps(results, indent=2))
         run_dir = out / task.name / f"{variant.slug}_seed{seed}_steps{budget.steps}"  # --steps runs do not clash
         flags = [*variant.all_flags(base_flags, task), *budget.flags]
-        checkpoint, train_s = lerobot_train(
-            dataset, run_dir / "train", budget.steps, budget.batch_size, seed, flags, policy_type=variant.policy_type
+        train_s = 0.0
+        if variant.stage1_flags is not None:
+            stage1_flags = [*base_flags, *task.policy_flags, *variant.stage1_flags, *budget.flags]
+            stage1, train_s = lerobot_train(
+                dataset, run_dir / "stage1", budget.steps, budget.batch_size, seed, stage1_flags,
+                policy_type=variant.policy_type, entry_point=args.trainer,
+            )
+            flags.append(f"--policy.frozen_encoder_path={stage1}")
+        checkpoint, seconds = lerobot_train(
+            dataset, run_dir / "train", budget.steps, budget.batch_size, seed, flags, policy_type=variant.policy_type,
+            entry_point=args.trainer,
         )
+        train_s += seconds
         evaluation = lerobot_eval(checkpoint, run_dir / "eval", task.env_flags(), budget.eval_episodes)
+        extra = after_eval(checkpoint, task) if after_eval is not None else {}
         results["runs"].append(
             {
                 "task": task.name,
@@ -145,11 +174,14 @@ def run(
                 "eval_episodes": len(evaluation["successes"]),
                 "train_s": round(train_s, 1),
                 "eval_s": evaluation["eval_s"],
+                "trainer": args.trainer,
+                **extra,
             }
         )
         results_path.write_text(json.dumps(results, indent=2))
         if not args.keep_checkpoints:
-            shutil.rmtree(run_dir / "train" / "checkpoints", ignore_errors=True)  # keep logs, not weights
+            for stage in ("stage1", "train"):  # keep logs, not weights
+                shutil.rmtree(run_dir / stage / "checkpoints", ignore_errors=True)
     results["setup"] = {
         "command": "python " + " ".join(sys.argv),
         "budget": asdict(budget),
@@ -269,12 +301,18 @@ class Benchmark:
     variants: dict[str, list[Variant]]
     base_flags: tuple[str, ...]
     chance: float | None = None
+    after_eval: Callable[[Path, Task], dict] | None = None  # see run()
+    trainer: str = "lerobot-train"  # default of --trainer
 
 
 def main(benchmark: Benchmark) -> tuple[argparse.Namespace, list[dict]]:
     """Parse the command line, run what is missing, write and print the report. Returns (args, summary)."""
-    args = parse_args(benchmark.description, benchmark.budgets, benchmark.tasks, benchmark.default_out)
-    results = run(args, benchmark.tasks, benchmark.variants, benchmark.base_flags, benchmark.title)
+    args = parse_args(
+        benchmark.description, benchmark.budgets, benchmark.tasks, benchmark.default_out, benchmark.trainer
+    )
+    results = run(
+        args, benchmark.tasks, benchmark.variants, benchmark.base_flags, benchmark.title, benchmark.after_eval
+    )
     summary = summarise(results, args.tasks.split(","), args.budget_spec.steps, args.budget_spec.seeds)
     print(report(results, summary, args.out, benchmark.title))
     bar_plot(summary, args.out / "success.png", benchmark.title, chance=benchmark.chance)

@@ -49,7 +49,7 @@ def train(root, env_cfg, steps: int, seed: int, batch_size: int = 32, **config_k
         loss, _ = policy({k: v[index] for k, v in samples.items()})
         optimizer.zero_grad()
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.get_optim_params(), config.optimizer_grad_clip_norm)
+        torch.nn.utils.clip_grad_norm_(policy.trainable_parameters(), config.optimizer_grad_clip_norm)
         optimizer.step()
         scheduler.step()
         policy.update()

@@ -174,3 +174,15 @@ def test_memory_probe_refuses_a_policy_without_episodic_memory(tmp_path):
     _save_cue_recall_policy(tmp_path / "model", use_episodic_memory=False)
     with pytest.raises(SystemExit, match="without episodic memory"):
         memory_probe.load_policy(tmp_path / "model")
+
+
+def test_seed_sweep_trains_a_two_stage_run_in_memory_and_probes_it(tmp_path):
+    summary = _benchmark("seed_sweep.py", tmp_path, "--variants", "DP-VPWEM two-stage")
+    assert [r["variant"] for r in summary["rows"]] == ["DP-VPWEM two-stage"]
+    (run,) = json.loads((tmp_path / "results.json").read_text())["runs"]
+    assert run["trainer"] == "lerobot-vpwem-train"
+    stage1 = tmp_path / "cue_recall_delay38" / "dp_vpwem_two_stage_seed1_steps4" / "stage1"
+    assert any(flag == f"--policy.frozen_encoder_path={stage1}/checkpoints/last/pretrained_model" for flag in run["flags"])
+    assert 0.0 <= run["probe_accuracy"] <= 1.0 and run["cue_shift"] >= 0.0
+    assert not (stage1 / "checkpoints").exists()  # weights of both stages deleted after the probe
+    assert "| DP-VPWEM two-stage | 1 |" in (tmp_path / "results.md").read_text()

@@ -30,7 +30,7 @@ def test_forward_backward_shapes(images, memory):
     loss, info = policy(batch)
     assert loss.dim() == 0 and torch.isfinite(loss)
     loss.backward()
-    grads = [p.grad for p in policy.get_optim_params()]
+    grads = [p.grad for p in policy.trainable_parameters()]
     assert any(g is not None and g.abs().sum() > 0 for g in grads)
     assert ("memory_frames" in info) is memory
     per_sample, _ = policy(batch, reduction="none")
@@ -72,7 +72,7 @@ def test_memory_dropout_zeroes_whole_sets_in_training_only():
 def test_ema_tracks_online_weights_and_is_used_for_inference():
     policy = tiny_policy()
     assert not any(p.requires_grad for p in policy.ema.parameters())
-    assert all(id(p) not in {id(q) for q in policy.ema.parameters()} for p in policy.get_optim_params())
+    assert all(id(p) not in {id(q) for q in policy.ema.parameters()} for p in policy.trainable_parameters())
     with torch.no_grad():
         for p in policy.model.parameters():
             p.add_(1.0)
@@ -260,3 +260,15 @@ def test_ptp_select_action_remembers_what_it_returned():
     torch.testing.assert_close(policy._executed, torch.stack(returned[-2:], dim=1))
     with pytest.raises(ValueError, match="n_obs_steps"):
         tiny_config(n_obs_steps=1, ptp_num_samples=2)
+
+
+def test_optimiser_groups_give_the_compressor_its_own_learning_rate():
+    policy = tiny_policy(compressor_lr_scale=10.0, optimizer_lr=1e-3)
+    rest, compressor = policy.get_optim_params()
+    assert compressor["lr"] == pytest.approx(1e-2) and "lr" not in rest  # the rest takes the optimiser's lr
+    assert {id(p) for p in compressor["params"]} == {id(p) for p in policy.model.compressor.parameters()}
+    assert len(rest["params"]) + len(compressor["params"]) == len(policy.trainable_parameters())
+    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
+    assert [group["lr"] for group in optimizer.param_groups] == pytest.approx([1e-3, 1e-2])
+    (only,) = tiny_policy(use_episodic_memory=False).get_optim_params()  # no compressor, one group
+    assert len(only["params"]) == len(list(tiny_policy(use_episodic_memory=False).model.parameters()))

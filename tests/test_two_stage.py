@@ -130,7 +130,7 @@ def test_stage2_loads_the_stage1_ema_encoder_frozen(aloha, stage1, tmp_path):
         torch.testing.assert_close(value, weights[f"ema.model.encoder.{name}"], rtol=0, atol=0)
     assert not weights["model.encoder.fuse.0.weight"].equal(weights["ema.model.encoder.fuse.0.weight"])
     assert not any(p.requires_grad for p in policy.model.encoder.parameters())
-    assert all(p.requires_grad for p in policy.get_optim_params())
+    assert all(p.requires_grad for p in policy.trainable_parameters())
     policy.train()
     assert not policy.model.encoder.training and policy.model.denoiser.training
 

@@ -20,6 +20,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionSinusoidalPosEmb
 from torch import Tensor, nn
+from torch.profiler import record_function
 
 
 @dataclass(frozen=True)
@@ -152,17 +153,20 @@ class ContextualMemoryCompressor(nn.Module):
         was_training = self.training
         try:
             self.eval()
-            with torch.no_grad():
+            with torch.no_grad(), record_function("vpwem.compressor_prefix"):
                 state = self.empty_state(batch)
                 first = int(valid.any(dim=0).long().argmax()) if bool(valid.any()) else n_frames
                 for k in range(first, n_frames - 1):  # leading slots that no row uses change nothing: skip
                     state = self.push(state, frames[:, k], timesteps[:, k], valid[:, k])
         finally:
             self.train(was_training)
-        last = valid[:, -1]
-        obs_cache, obs_valid = fifo_append(state.obs_cache, state.obs_valid, self.stamp(frames[:, -1], timesteps[:, -1]).detach(), last)
-        # Rows with no push at all have empty caches here, so this pass yields their empty-memory output too.
-        _, memory = self._compress(obs_cache, obs_valid, state.summaries, state.summary_valid)
+        with record_function("vpwem.compressor_last_pass"):
+            last = valid[:, -1]
+            obs_cache, obs_valid = fifo_append(
+                state.obs_cache, state.obs_valid, self.stamp(frames[:, -1], timesteps[:, -1]).detach(), last
+            )
+            # Rows with no push at all have empty caches here, so this pass yields their empty-memory output too.
+            _, memory = self._compress(obs_cache, obs_valid, state.summaries, state.summary_valid)
         return memory
 
     # --- one pass through the blocks ---------------------------------------------------------------------

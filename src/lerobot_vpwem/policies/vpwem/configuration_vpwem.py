@@ -91,6 +91,8 @@ class VpwemConfig(PreTrainedConfig):
     # trick) or "first" (exactly what inference pushes). Inference always pushes the segment's first frame.
     memory_frame_choice: str = "random"
     memory_dropout: float = 0.3  # whole-set zeroing of the episodic memory per training sample
+    # Learning rate of the compressor relative to `optimizer_lr` (its own AdamW parameter group).
+    compressor_lr_scale: float = 1.0
 
     # --- Denoiser (Chi-style causal transformer decoder) ------------------------------------------
     denoiser_layers: int = 8
@@ -170,6 +172,7 @@ class VpwemConfig(PreTrainedConfig):
         _choice("noise_scheduler_type", self.noise_scheduler_type, NOISE_SCHEDULERS)
         _choice("prediction_type", self.prediction_type, ("epsilon", "sample"))
         _require(0.0 <= self.memory_dropout < 1.0, f"`memory_dropout` must be in [0, 1), got {self.memory_dropout}.")
+        _require(self.compressor_lr_scale > 0, f"`compressor_lr_scale` must be > 0, got {self.compressor_lr_scale}.")
         _require(0.0 <= self.ema_decay < 1.0, f"`ema_decay` must be in [0, 1), got {self.ema_decay}.")
         for name, heads in (("compressor_heads", self.compressor_heads), ("denoiser_heads", self.denoiser_heads)):
             _require(

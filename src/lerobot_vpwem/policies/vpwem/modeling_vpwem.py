@@ -21,6 +21,7 @@ from diffusers.schedulers.scheduling_ddpm import DDPMScheduler
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
+from torch.profiler import record_function  # labels for benchmarks/profile_step.py; no cost when not profiling
 
 from lerobot_vpwem.nn.compressor import CompressorState, ContextualMemoryCompressor
 from lerobot_vpwem.nn.denoiser import CausalTransformerDenoiser, MemoryConditionedDenoiser
@@ -142,8 +143,21 @@ class VpwemPolicy(PreTrainedPolicy):
         self.reset()
 
     # --- LeRobot hooks ---------------------------------------------------------------------------------
-    def get_optim_params(self):
-        return [p for p in self.model.parameters() if p.requires_grad]  # a frozen encoder has none
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """What the optimiser updates: every online weight but a frozen encoder's (the EMA copy is not trained)."""
+        return [p for p in self.model.parameters() if p.requires_grad]
+
+    def get_optim_params(self) -> list[dict]:
+        """AdamW parameter groups: the compressor at ``compressor_lr_scale`` times the lr, the rest at the lr; a
+        frozen encoder's parameters are in neither."""
+        compressor = self.model.compressor
+        compressor_ids = {id(p) for p in compressor.parameters()} if compressor is not None else set()
+        trainable = self.trainable_parameters()
+        groups = [{"params": [p for p in trainable if id(p) not in compressor_ids]}]
+        if compressor_ids:
+            lr = self.config.optimizer_lr * self.config.compressor_lr_scale
+            groups.append({"params": [p for p in trainable if id(p) in compressor_ids], "lr": lr})
+        return groups
 
     def update(self) -> None:
         """Called by lerobot-train after every optimiser step."""
@@ -188,15 +202,17 @@ class VpwemPolicy(PreTrainedPolicy):
         history = {key: batch[key] for key in encoder.input_keys}  # key -> (B, T, ...)
         batch_size, history_len = batch[encoder.input_keys[0]].shape[:2]
         n_obs = config.n_obs_steps
-        working = encoder(_flatten_time({key: value[:, -n_obs:] for key, value in history.items()}))
-        working = working.view(batch_size, n_obs, -1)
+        with record_function("vpwem.encode_window"):
+            working = encoder(_flatten_time({key: value[:, -n_obs:] for key, value in history.items()}))
+            working = working.view(batch_size, n_obs, -1)
         if self.model.compressor is None:
             return working, None, {}
 
         is_pad = history_padding(batch)  # (B, T)
         current = self._current_frame_index(batch, is_pad)
         frames = self._memory_schedule(current, config.delta_window_history)
-        with torch.no_grad():  # cached frames are detached anyway: no graph through the encoder
+        # cached frames are detached anyway: no graph through the encoder
+        with torch.no_grad(), record_function("vpwem.encode_memory_frames"):
             memory_frames = self._encode_memory_frames(history, frames.positions, frames.valid)
         episodic = self.model.compressor(memory_frames, frames.timesteps, frames.valid)
         return working, episodic, {"memory_frames": frames.valid.sum(1).float().mean().item()}
@@ -333,7 +349,8 @@ class VpwemPolicy(PreTrainedPolicy):
         steps = torch.randint(0, self.config.num_train_timesteps, (actions.shape[0],), device=actions.device)
         noisy = self.noise_scheduler.add_noise(actions, noise, steps)
         condition = self.model.denoiser.encode_condition(working, episodic)
-        prediction = self.model.denoiser(noisy, steps, condition)
+        with record_function("vpwem.denoiser"):
+            prediction = self.model.denoiser(noisy, steps, condition)
         target = noise if self.config.prediction_type == "epsilon" else actions
         return F.mse_loss(prediction, target, reduction="none")
 

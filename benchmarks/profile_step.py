@@ -1,0 +1,139 @@
+"""Where a VPWEM training step's time goes: data, encoder, compressor, denoiser, backward, optimiser + EMA.
+
+The step is LeRobot's: the dataset, policy, processors, optimiser and scheduler come from LeRobot's factories
+with the same ``--policy.*`` / ``--dataset.*`` flags as ``lerobot-train``, the batch from its
+``EpisodeAwareSampler``, and the update is ``lerobot_train.update_policy``. The step runs under
+``torch.profiler``; the policy's own regions (``record_function("vpwem.*")``: window encoder, memory-frame
+encoder, compressor prefix and last pass, denoiser) are summed per step, and the rest of the forward, the
+backward, clipping, the optimiser step and the EMA update are what ``update_policy`` spends besides them.
+
+    python benchmarks/profile_step.py --config mikasa_stock            # presets: see CONFIGS
+    python benchmarks/profile_step.py --config aloha_end_to_end --steps 3
+    python benchmarks/profile_step.py --in-memory --config mikasa_stock  # batches from InMemoryLeRobotDataset
+
+Prints a table and writes ``--out`` (default ``outputs/profile_step``)/<config>.{json,md}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import draccus
+import torch
+from torch.profiler import ProfilerActivity, profile
+
+import cost
+import train_speed
+from runner import _dataset
+
+from lerobot_vpwem.data.in_memory import InMemoryLeRobotDataset
+from lerobot_vpwem.experiment import machine
+
+REGIONS = (
+    "vpwem.encode_window",
+    "vpwem.encode_memory_frames",
+    "vpwem.compressor_prefix",
+    "vpwem.compressor_last_pass",
+    "vpwem.denoiser",
+)
+
+
+def preset(name: str, out: Path) -> tuple[list[str], int]:
+    """lerobot-train flags (dataset + policy) and batch size of a preset configuration."""
+    if name in train_speed.CONFIGS:
+        task, budget, base = train_speed.CONFIGS[name]
+        dataset = _dataset(task, budget, out, {"datasets": {}})
+        return [f"--dataset.repo_id=local/{dataset.name}", f"--dataset.root={dataset}", *base, *task.policy_flags], budget.batch_size
+    if name == "aloha_end_to_end":
+        from lerobot_vpwem.data.synthetic_aloha import make_synthetic_aloha
+
+        root = out / "data" / "aloha_1500_48x64"
+        if not (root / "meta" / "info.json").exists():
+            make_synthetic_aloha(root, 3, 1500, cameras=3, image_shape=(48, 64))
+        return [f"--dataset.repo_id=local/{root.name}", f"--dataset.root={root}", *cost.BASE, "--policy.max_history_frames=1500"], 8
+    raise SystemExit(f"unknown --config {name!r}; presets: {[*train_speed.CONFIGS, 'aloha_end_to_end']}")
+
+
+def main() -> None:
+    from lerobot.configs.train import TrainPipelineConfig
+    from lerobot.datasets import EpisodeAwareSampler
+    from lerobot.datasets.factory import make_dataset
+    from lerobot.optim.factory import make_optimizer_and_scheduler
+    from lerobot.policies import make_policy, make_pre_post_processors
+    from lerobot.scripts.lerobot_train import update_policy
+    from lerobot.utils.import_utils import register_third_party_plugins
+    from lerobot.utils.logging_utils import AverageMeter, MetricsTracker
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", default="mikasa_stock")
+    parser.add_argument("--steps", type=int, default=10, help="profiled steps (after 2 warm-up steps)")
+    parser.add_argument("--in-memory", action="store_true")
+    parser.add_argument("--out", type=Path, default=Path("outputs/profile_step"))
+    args = parser.parse_args()
+    register_third_party_plugins()
+    flags, batch_size = preset(args.config, args.out)
+    cfg = draccus.parse(
+        TrainPipelineConfig,
+        args=["--policy.type=vpwem", "--policy.device=cpu", "--policy.push_to_hub=false", f"--batch_size={batch_size}",
+              f"--output_dir={args.out / 'run'}", *flags],
+    )
+    cfg.validate()
+    torch.manual_seed(1)
+    dataset = make_dataset(cfg)
+    source = InMemoryLeRobotDataset(dataset) if args.in_memory else dataset
+    policy = make_policy(cfg.policy, ds_meta=dataset.meta)
+    preprocessor, _ = make_pre_post_processors(cfg.policy, dataset_stats=dataset.meta.stats)
+    optimizer, scheduler = make_optimizer_and_scheduler(cfg, policy)
+    sampler = EpisodeAwareSampler(dataset.meta.episodes["dataset_from_index"], dataset.meta.episodes["dataset_to_index"],
+                                  drop_n_last_frames=0, shuffle=True, seed=1)
+    loader = iter(torch.utils.data.DataLoader(source, batch_size=batch_size, sampler=sampler, num_workers=0))
+    from accelerate import Accelerator
+
+    accelerator = Accelerator(cpu=True)
+    meters = {k: AverageMeter(k, ":.3f") for k in ("loss", "grad_norm", "lr", "update_s", "dataloading_s")}
+    tracker = MetricsTracker(batch_size, dataset.num_frames, dataset.num_episodes, meters)
+    rows = []
+    for step in range(args.steps + 2):
+        start = time.perf_counter()
+        batch = next(loader)
+        for key in dataset.meta.camera_keys:
+            if key in batch and batch[key].dtype == torch.uint8:
+                batch[key] = batch[key].float() / 255.0
+        batch = preprocessor(batch)
+        data_s = time.perf_counter() - start
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            start = time.perf_counter()
+            update_policy(tracker, policy, batch, optimizer, cfg.optimizer.grad_clip_norm, accelerator, scheduler)
+            update_s = time.perf_counter() - start
+        if step < 2:
+            continue
+        regions = {e.key: e.cpu_time_total / 1e6 for e in prof.key_averages() if e.key in REGIONS}
+        rows.append({"data_s": data_s, "update_s": update_s, **{r: regions.get(r, 0.0) for r in REGIONS}})
+    mean = {k: statistics.fmean(r[k] for r in rows) for k in rows[0]}
+    forward_regions = sum(mean[r] for r in REGIONS)
+    mean["backward + optimiser + EMA + rest"] = mean["update_s"] - forward_regions
+    total = mean["data_s"] + mean["update_s"]
+    order = ["data_s", *REGIONS, "backward + optimiser + EMA + rest"]
+    lines = [
+        f"`python benchmarks/profile_step.py --config {args.config}{' --in-memory' if args.in_memory else ''} --steps "
+        f"{args.steps}`: batch {batch_size}, mean over {len(rows)} profiled steps (profiler overhead included); {machine()}.",
+        "",
+        "| part of the step | s/step | share |",
+        "|---|---|---|",
+        *(f"| {name.removeprefix('vpwem.')} | {mean[name]:.4f} | {mean[name] / total:.0%} |" for name in order),
+        f"| total | {total:.4f} | 100% |",
+    ]
+    text = "\n".join(lines)
+    args.out.mkdir(parents=True, exist_ok=True)
+    slug = args.config + ("_in_memory" if args.in_memory else "")
+    (args.out / f"{slug}.md").write_text(text + "\n")
+    (args.out / f"{slug}.json").write_text(json.dumps({"config": args.config, "flags": flags, "mean": mean, "steps": rows}, indent=1))
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,89 @@
+"""Seed sweep on CueRecall (delay 38): does VPWEM learn to use its memory on every training seed?
+
+Trains K seeds of each hypothesis (a ``Variant``: one change against the default DP-VPWEM) with the shared
+runner (``lerobot-vpwem-train`` by default: same losses as ``lerobot-train``, several times faster here),
+evaluates each with ``lerobot-eval`` on env seeds 10000+, and probes each final checkpoint with
+``memory_probe.probe`` before it is deleted: the target accuracy from the episodic memory and the cue shift
+(how far the cue moves the memory, relative to its norm) at the step before the go step. A run that failed
+to use its memory shows chance success and a cue shift near 0 (see ``docs/memory_sweep.md``).
+
+    python benchmarks/seed_sweep.py                                  # every hypothesis, seeds 1-10
+    python benchmarks/seed_sweep.py --variants "DP-VPWEM" --seeds 1,2,3
+
+Writes ``--out`` (default ``outputs/seed_sweep``): results.json (every run with its probe numbers), results.md,
+summary.json and success.png; reruns skip finished runs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import runner
+from baselines_cue_recall import TASK
+from memory_probe import load_policy, probe
+from runner import Budget, Task, Variant
+
+from lerobot_vpwem.experiment import CUE_RECALL_CPU_FLAGS, EVAL_SEED
+
+SEEDS = tuple(range(1, 11))
+BUDGETS = {
+    "smoke": Budget(episodes=3, steps=4, batch_size=4, seeds=(1,), eval_episodes=2),
+    "quick": Budget(episodes=60, steps=1500, batch_size=32, seeds=SEEDS, eval_episodes=50),
+}
+MEMORY_OFF = ("--policy.use_episodic_memory=false",)
+HYPOTHESES = [
+    Variant("DP-VPWEM"),  # the default configuration of the CueRecall baselines table
+    Variant("DP (memory off)", MEMORY_OFF),
+    # The encoder frozen after a memory-off stage 1 of the same seed; stage 2 trains compressor + denoiser.
+    Variant("DP-VPWEM two-stage", stage1_flags=MEMORY_OFF),
+    Variant("DP-VPWEM compressor lr x10", ("--policy.compressor_lr_scale=10",)),
+]
+PROBE_EPISODES_PER_TARGET = 10
+
+
+def probe_memory(checkpoint: Path, task: Task) -> dict:
+    """Target accuracy and cue shift of the episodic memory at the step before the go step."""
+    policy, preprocessor, postprocessor = load_policy(checkpoint)
+    if not policy.config.use_episodic_memory:
+        return {}
+    go_step = task.env["go_step"]
+    result = probe(policy, preprocessor, postprocessor, task.env, PROBE_EPISODES_PER_TARGET, go_step, False, EVAL_SEED)
+    last = next(r for r in result["rows"] if r["step"] == go_step - 1)
+    return {"probe_accuracy": round(last["accuracy"], 3), "cue_shift": round(last["cue_shift"], 4)}
+
+
+BENCHMARK = runner.Benchmark(
+    title="Seed sweep on CueRecall (delay 38): memory use per training seed",
+    description=__doc__,
+    default_out="outputs/seed_sweep",
+    budgets=BUDGETS,
+    tasks={TASK.name: TASK},
+    variants={TASK.name: HYPOTHESES},
+    base_flags=CUE_RECALL_CPU_FLAGS,
+    chance=1 / 3,
+    after_eval=probe_memory,
+    trainer="lerobot-vpwem-train",
+)
+
+
+def main() -> None:
+    args, _ = runner.main(BENCHMARK)
+    per_seed_table(args.out)
+
+
+def per_seed_table(out: Path) -> None:
+    """Append every run's success, probe accuracy and cue shift to results.md (the runner reports means)."""
+    import json
+
+    runs = json.loads((out / "results.json").read_text())["runs"]
+    lines = ["", "Per run (probe at the step before the go step, 10 episodes per target):", "",
+             "| hypothesis | seed | success | probe accuracy | cue shift |", "|---|---|---|---|---|"]
+    for r in sorted(runs, key=lambda r: (r["variant"], r["seed"])):
+        lines.append(f"| {r['variant']} | {r['seed']} | {r['success']:.2f} | {r.get('probe_accuracy', '-')} | {r.get('cue_shift', '-')} |")
+    with (out / "results.md").open("a") as handle:
+        handle.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
