@@ -34,6 +34,8 @@ MEMORY_OFF = ("--policy.use_episodic_memory=false",)
 HYPOTHESES = [
     Variant("DP-VPWEM"),  # the default configuration of the CueRecall baselines table
     Variant("DP (memory off)", MEMORY_OFF),
+    # The cue moves a failing run's memory by ~1 % of its norm: normalise the memory over the batch.
+    Variant("DP-VPWEM memory batch-norm", ("--policy.memory_norm=batch",)),
     # The encoder frozen after a memory-off stage 1 of the same seed; stage 2 trains compressor + denoiser.
     Variant("DP-VPWEM two-stage", stage1_flags=MEMORY_OFF),
     Variant("DP-VPWEM compressor lr x10", ("--policy.compressor_lr_scale=10",)),

@@ -272,3 +272,23 @@ def test_optimiser_groups_give_the_compressor_its_own_learning_rate():
     assert [group["lr"] for group in optimizer.param_groups] == pytest.approx([1e-3, 1e-2])
     (only,) = tiny_policy(use_episodic_memory=False).get_optim_params()  # no compressor, one group
     assert len(only["params"]) == len(list(tiny_policy(use_episodic_memory=False).model.parameters()))
+
+
+def test_memory_batch_norm_reads_a_normalised_memory_and_is_off_by_default():
+    assert not any("memory_norm" in key for key in tiny_policy().state_dict())  # the paper's model: no extra weights
+    policy = tiny_policy(memory_norm="batch")
+    policy.train()
+    loss, _ = policy(train_batch(policy, batch_size=8))
+    loss.backward()
+    assert policy.model.memory_norm.weight.grad is not None
+    policy.update()  # the EMA copy takes the running statistics
+    assert torch.equal(policy.ema.model.memory_norm.running_mean, policy.model.memory_norm.running_mean)
+    policy.eval().reset()
+    for _ in range(8):
+        policy.select_action(frame(batch_size=3))
+    raw = policy._memory.compressor.memory
+    norm = policy.inference_model.memory_norm
+    expected = (raw - norm.running_mean) / torch.sqrt(norm.running_var + norm.eps) * norm.weight + norm.bias
+    torch.testing.assert_close(policy.episodic_memory, expected)  # what the denoiser reads
+    with pytest.raises(ValueError, match="memory_norm"):
+        tiny_policy(memory_norm="layer")

@@ -14,6 +14,7 @@ from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 SUMMARY_CACHE_MODES = ("output", "input")
 MEMORY_FRAME_CHOICES = ("random", "first")
 HISTORY_SAMPLINGS = ("strided", "dense")
+MEMORY_NORMS = ("none", "batch")
 NOISE_SCHEDULERS = ("DDPM", "DDIM")
 # History that stock `lerobot-train` fetches per end-to-end sample when `max_history_frames` is None: it builds
 # the dataset's delta windows before the policy sees the dataset, so it cannot know the longest episode.
@@ -93,6 +94,11 @@ class VpwemConfig(PreTrainedConfig):
     memory_dropout: float = 0.3  # whole-set zeroing of the episodic memory per training sample
     # Learning rate of the compressor relative to `optimizer_lr` (its own AdamW parameter group).
     compressor_lr_scale: float = 1.0
+    # How the episodic memory is normalised before the denoiser reads it. "none": as the compressor outputs it
+    # (the paper). "batch": BatchNorm of every memory token's features over the batch (running statistics at
+    # inference), so the part of the memory that differs between episodes reaches the denoiser at unit scale
+    # however small it starts next to the memory's shared constant part.
+    memory_norm: str = "none"
 
     # --- Denoiser (Chi-style causal transformer decoder) ------------------------------------------
     denoiser_layers: int = 8
@@ -169,6 +175,7 @@ class VpwemConfig(PreTrainedConfig):
         _choice("summary_cache_mode", self.summary_cache_mode, SUMMARY_CACHE_MODES)
         _choice("memory_frame_choice", self.memory_frame_choice, MEMORY_FRAME_CHOICES)
         _choice("history_sampling", self.history_sampling, HISTORY_SAMPLINGS)
+        _choice("memory_norm", self.memory_norm, MEMORY_NORMS)
         _choice("noise_scheduler_type", self.noise_scheduler_type, NOISE_SCHEDULERS)
         _choice("prediction_type", self.prediction_type, ("epsilon", "sample"))
         _require(0.0 <= self.memory_dropout < 1.0, f"`memory_dropout` must be in [0, 1), got {self.memory_dropout}.")

@@ -66,7 +66,17 @@ class VpwemModel(nn.Module):
             if config.use_episodic_memory
             else None
         )
+        # Identity for memory_norm="none", so such checkpoints hold no extra weights.
+        self.memory_norm = (
+            nn.BatchNorm1d(config.dim_model) if config.memory_norm == "batch" and config.use_episodic_memory else nn.Identity()
+        )
         self.denoiser = self.make_denoiser(config)
+
+    def normalize_memory(self, episodic: Tensor | None) -> Tensor | None:
+        """(B, M, D) episodic memory as the denoiser reads it (``memory_norm``)."""
+        if episodic is None or isinstance(self.memory_norm, nn.Identity):
+            return episodic
+        return self.memory_norm(episodic.flatten(0, 1)).view_as(episodic)
 
     @staticmethod
     def denoiser_layout(config: VpwemConfig) -> dict:
@@ -175,7 +185,7 @@ class VpwemPolicy(PreTrainedPolicy):
         reads it; None before the first frame or without episodic memory. For probes (``benchmarks/``)."""
         if self._memory is None or self._memory.compressor is None:
             return None
-        return self._memory.compressor.memory
+        return self.inference_model.normalize_memory(self._memory.compressor.memory)
 
     @property
     def inference_model(self) -> VpwemModel:
@@ -186,7 +196,8 @@ class VpwemPolicy(PreTrainedPolicy):
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         batch = check_training_batch(batch, self.config, self.model.encoder.input_keys)
         working, episodic, info = self.encode_history(batch)
-        loss = self._diffusion_loss(batch, working, self._drop_memory(episodic))  # (B, T_a, A)
+        episodic = self._drop_memory(self.model.normalize_memory(episodic))
+        loss = self._diffusion_loss(batch, working, episodic)  # (B, T_a, A)
         weight = self._loss_weight(batch, loss)
         per_sample = (loss * weight).sum(dim=(1, 2)) / weight.sum(dim=(1, 2)).clamp(min=1)
         info["loss"] = per_sample.mean().item()
@@ -441,7 +452,7 @@ class VpwemPolicy(PreTrainedPolicy):
     def _denoise(self, n_samples: int = 1) -> Tensor:
         """Reverse diffusion for every row of the current memory, ``n_samples`` chunks per row (row-major)."""
         model, memory = self.inference_model, self._memory
-        episodic = memory.compressor.memory if memory.compressor is not None else None
+        episodic = self.episodic_memory
         condition = model.denoiser.encode_condition(memory.window, episodic).repeat_interleave(n_samples, dim=0)
         batch_size = condition.shape[0]
         sample = torch.randn(
