@@ -51,11 +51,12 @@ def step_times(log: Path) -> dict:
         raise SystemExit(f"no step timings in {log}: train for more than two log windows")
     update = statistics.fmean(u for u, _ in windows)
     data = statistics.fmean(d for _, d in windows)
-    return {"updt_s": round(update, 4), "data_s": round(data, 4), "step_s": round(update + data, 4)}
+    losses = re.findall(r"step:\S+ .*?loss:([0-9.]+)", log.read_text())
+    return {"updt_s": round(update, 4), "data_s": round(data, 4), "step_s": round(update + data, 4), "losses": losses}
 
 
 def train(entry: str, dataset: Path, out: Path, steps: int, batch_size: int, flags: list[str]) -> dict:
-    """One run with ``entry``; ``lerobot-train`` gets the benchmarks' one loader worker, the in-memory path none."""
+    """One run with ``entry``, both with the benchmarks' one loader worker (same flags: the same losses)."""
     _, wall = lerobot_train(
         dataset, out, steps, batch_size, seed=1, policy_flags=flags, entry_point=entry, log_freq=max(steps // 8, 1)
     )
@@ -85,15 +86,17 @@ def main() -> None:
         stock, fast = timings["lerobot-train"], timings["lerobot-vpwem-train"]
         rows.append(
             f"| {name} | {budget.batch_size} | {stock['data_s']:.3f} + {stock['updt_s']:.3f} = {stock['step_s']:.3f} | "
-            f"{fast['data_s']:.3f} + {fast['updt_s']:.3f} = {fast['step_s']:.3f} | {stock['step_s'] / fast['step_s']:.1f}x |"
+            f"{fast['data_s']:.3f} + {fast['updt_s']:.3f} = {fast['step_s']:.3f} | {stock['step_s'] / fast['step_s']:.1f}x | "
+            f"{'yes' if stock['losses'] == fast['losses'] else 'no'} ({len(stock['losses'])} logged) |"
         )
     text = "\n".join(
         [
             f"`python {' '.join(sys.argv)}`: {args.steps} steps per run, seed 1; {machine()}. Step time = LeRobot's "
-            "logged data_s + updt_s, mean over the log windows after the first; both runs of a row back to back.",
+            "logged data_s + updt_s, mean over the log windows after the first; both runs of a row back to back, "
+            "both with --num_workers=1.",
             "",
-            "| configuration | batch | lerobot-train (1 loader worker) s/step | lerobot-vpwem-train s/step | speed-up |",
-            "|---|---|---|---|---|",
+            "| configuration | batch | lerobot-train s/step | lerobot-vpwem-train s/step | speed-up | same losses |",
+            "|---|---|---|---|---|---|",
             *rows,
         ]
     )

@@ -7,6 +7,11 @@ then wrapped in an ``InMemoryLeRobotDataset`` that answers the same items from t
 dataset no longer costs milliseconds per item. Because the dataset is known before its delta windows are
 built here, a VPWEM policy with ``max_history_frames`` unset trains on whole episodes.
 
+``--num_workers`` keeps its meaning: loader workers get a copy of the tensors and, items being cheap, idle
+most of the time. With the same flags the run draws the same random numbers as ``lerobot-train`` and gives
+the same losses throughout (with ``--num_workers=0`` too; only a different worker count changes the stream,
+as it does for ``lerobot-train``: without persistent workers the loader draws a seed per epoch).
+
 Videos are not decoded into memory: a video dataset trains its encoder with stock ``lerobot-train``
 (stage 1) and its long-context head here with ``--policy.frozen_encoder_path`` (stage 2), where the
 embedding store replaces the cameras.
@@ -41,9 +46,6 @@ def in_memory_datasets(make_train_eval_datasets):
         train, evaluation = make_train_eval_datasets(cfg)
         # With the embedding store the policy reads its cameras from the store, not from the batch.
         skip = tuple(train.meta.camera_keys) if getattr(cfg.trainable_config, "uses_embedding_store", False) else ()
-        if cfg.num_workers:
-            logging.info("In-memory dataset: batches are gathered in the main process (--num_workers=%d ignored)", cfg.num_workers)
-            cfg.num_workers = 0
         return InMemoryLeRobotDataset(train, skip), InMemoryLeRobotDataset(evaluation, skip) if evaluation else None
 
     return make
