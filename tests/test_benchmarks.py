@@ -177,9 +177,10 @@ def test_memory_probe_refuses_a_policy_without_episodic_memory(tmp_path):
 
 
 def test_seed_sweep_trains_a_two_stage_run_in_memory_and_probes_it(tmp_path):
-    summary = _benchmark("seed_sweep.py", tmp_path, "--variants", "DP-VPWEM two-stage")
-    assert [r["variant"] for r in summary["rows"]] == ["DP-VPWEM two-stage"]
-    (run,) = json.loads((tmp_path / "results.json").read_text())["runs"]
+    summary = _benchmark("seed_sweep.py", tmp_path, "--variants", "DP (memory off),DP-VPWEM two-stage")
+    assert [r["variant"] for r in summary["rows"]] == ["DP (memory off)", "DP-VPWEM two-stage"]
+    memory_off, run = json.loads((tmp_path / "results.json").read_text())["runs"]
+    assert "cue_shift" not in memory_off  # nothing to probe without episodic memory
     assert run["trainer"] == "lerobot-vpwem-train"
     stage1 = tmp_path / "cue_recall_delay38" / "dp_vpwem_two_stage_seed1_steps4" / "stage1"
     assert any(flag == f"--policy.frozen_encoder_path={stage1}/checkpoints/last/pretrained_model" for flag in run["flags"])
