@@ -123,7 +123,7 @@ def load_or_build_store(
     final = directory / STORE_FILE
     if final.is_file():
         logging.info("Embedding store %s: reusing %s", key, final)
-        return EmbeddingStore(torch.from_numpy(np.load(final, mmap_mode="r")[:]), bounds, directory)
+        return EmbeddingStore(torch.from_numpy(np.load(final)), bounds, directory)
     directory.mkdir(parents=True, exist_ok=True)
     partial, progress = directory / PARTIAL_FILE, directory / PROGRESS_FILE
     done = json.loads(progress.read_text())["episodes_done"] if progress.is_file() and partial.is_file() else 0
@@ -147,4 +147,4 @@ def load_or_build_store(
     (directory / "store.json").write_text(
         json.dumps({"frames": bounds.num_frames, "dim": dim, "keys": keys, "dataset": str(dataset.meta.root)}, indent=1)
     )
-    return EmbeddingStore(torch.from_numpy(np.load(final, mmap_mode="r")[:]), bounds, directory)
+    return EmbeddingStore(torch.from_numpy(np.load(final)), bounds, directory)
