@@ -32,6 +32,8 @@ from pathlib import Path
 
 import torch
 
+from train_speed import step_times
+
 from lerobot_vpwem.experiment import BIN, machine
 
 RATIO = 20
@@ -75,16 +77,6 @@ def peak_rss_of(command: list[str], log: Path) -> tuple[float, float]:
     if result.returncode != 0:
         raise SystemExit(f"failed: {' '.join(command)}\n" + "\n".join(log.read_text().splitlines()[-30:]))
     return time.time() - start, int(result.stdout.strip().splitlines()[-1]) / 1024
-
-
-def step_times(log: Path) -> dict:
-    import re
-
-    windows = [(float(u), float(d)) for u, d in re.findall(r"updt_s:([0-9.]+) data_s:([0-9.]+)", log.read_text())][1:]
-    return {
-        "updt_s": round(statistics.fmean(u for u, _ in windows), 3),
-        "data_s": round(statistics.fmean(d for _, d in windows), 3),
-    }
 
 
 def inference_latency(checkpoint: Path, steps: tuple[int, ...]) -> dict:

@@ -24,6 +24,7 @@ import logging
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot.scripts import lerobot_train
 
+from lerobot_vpwem.data.episodes import EpisodeBounds
 from lerobot_vpwem.data.in_memory import InMemoryLeRobotDataset
 from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig
 
@@ -34,7 +35,7 @@ def resolve_whole_history(cfg) -> None:
     if not isinstance(policy, VpwemConfig) or policy.max_history_frames is not None or policy.uses_embedding_store:
         return
     meta = LeRobotDatasetMetadata(cfg.dataset.repo_id, root=cfg.dataset.root, revision=cfg.dataset.revision)
-    policy.max_history_frames = max(int(max(meta.episodes["length"])), policy.n_obs_steps)
+    policy.max_history_frames = max(EpisodeBounds.from_meta(meta).longest_episode, policy.n_obs_steps)
     logging.info("VPWEM: whole-episode histories, max_history_frames=%d", policy.max_history_frames)
 
 

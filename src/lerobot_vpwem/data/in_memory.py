@@ -12,14 +12,14 @@ from __future__ import annotations
 
 import logging
 
+import numpy as np
+import pyarrow as pa
 import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
 from lerobot_vpwem.data.episodes import EpisodeBounds
 
-# Columns LeRobot adds to every item besides the features' own.
-INDEX_COLUMNS = ("index", "timestamp", "frame_index", "episode_index", "task_index")
 MAX_IN_MEMORY_BYTES = 8 * 2**30
 
 
@@ -50,19 +50,8 @@ class InMemoryLeRobotDataset(Dataset):
             for key in hf.column_names
             if key not in skip_keys and key not in meta.video_keys and key != "task"
         ]
-        self.columns: dict[str, Tensor] = {}
-        n_bytes = 0
-        for key in keys:
-            values = torch.stack(list(hf[key])) if key in meta.camera_keys else _column_tensor(hf, key)
-            table = values.new_zeros((self.bounds.num_frames, *values.shape[1:]))
-            table[index] = values
-            self.columns[key] = table
-            n_bytes += table.numel() * table.element_size()
-            if n_bytes > MAX_IN_MEMORY_BYTES:
-                raise ValueError(
-                    f"The dataset's columns exceed {MAX_IN_MEMORY_BYTES / 2**30:.0f} GiB in memory; train with stock "
-                    "`lerobot-train`, or in two stages with an embedding store for the cameras."
-                )
+        self.columns = global_index_columns(dataset, keys, self.bounds.num_frames)
+        n_bytes = sum(table.numel() * table.element_size() for table in self.columns.values())
         self.delta_indices = {
             key: torch.as_tensor(offsets, dtype=torch.long)
             for key, offsets in (dataset._ensure_reader().delta_indices or {}).items()
@@ -99,12 +88,31 @@ class InMemoryLeRobotDataset(Dataset):
         return item
 
 
+def global_index_columns(dataset, keys: list[str], n_frames: int) -> dict[str, Tensor]:
+    """Non-video columns of a LeRobotDataset as tensors whose row i is the frame with global ``index`` i.
+
+    Refuses more than MAX_IN_MEMORY_BYTES: a dataset that large trains through stock ``lerobot-train`` or an
+    embedding store instead."""
+    hf = dataset.hf_dataset
+    index = torch.as_tensor(hf.data.column("index").to_numpy(), dtype=torch.long)
+    columns, n_bytes = {}, 0
+    for key in keys:
+        values = torch.stack(list(hf[key])) if key in dataset.meta.camera_keys else _column_tensor(hf, key)
+        table = values.new_zeros((n_frames, *values.shape[1:]))
+        table[index] = values
+        columns[key] = table
+        n_bytes += table.numel() * table.element_size()
+        if n_bytes > MAX_IN_MEMORY_BYTES:
+            raise ValueError(
+                f"The dataset's columns exceed {MAX_IN_MEMORY_BYTES / 2**30:.0f} GiB in memory; train with stock "
+                "`lerobot-train`, or in two stages with an embedding store for the cameras."
+            )
+    return columns
+
+
 def _column_tensor(hf, key: str) -> Tensor:
     """A whole Arrow column as one tensor, with the dtypes LeRobot's per-item transform gives."""
     column = hf.data.column(key)
-    import numpy as np
-    import pyarrow as pa
-
     if pa.types.is_list(column.type) or pa.types.is_fixed_size_list(column.type) or pa.types.is_large_list(column.type):
         values = np.stack(column.to_numpy(zero_copy_only=False))
     else:

@@ -30,6 +30,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from lerobot_vpwem.data.episodes import EpisodeBounds
+from lerobot_vpwem.data.in_memory import global_index_columns
 
 STORE_FILE = "embeddings.npy"
 PARTIAL_FILE = "embeddings.partial.npy"
@@ -80,26 +81,21 @@ class EpisodeFrameReader:
     """Reads a dataset's frames episode by episode, as the training loop hands them to the preprocessor
     (cameras float in [0, 1], CHW), for the given observation keys."""
 
-    def __init__(self, dataset, keys: list[str]):
+    def __init__(self, dataset, keys: list[str], n_frames: int):
         self.dataset, self.meta, self.keys = dataset, dataset.meta, keys
-        hf = dataset.hf_dataset
-        self.columns = {
-            key: torch.stack(list(hf[key])) for key in keys if key not in self.meta.video_keys
-        }  # key -> (N, ...) in hf order
-        self.timestamps = torch.as_tensor(hf.data.column("timestamp").to_numpy())
-        self.row_of_index = {int(i): row for row, i in enumerate(hf.data.column("index").to_numpy())}
+        low_dim = [key for key in keys if key not in self.meta.video_keys]
+        self.columns = global_index_columns(dataset, [*low_dim, "timestamp"], n_frames)  # key -> (N, ...)
 
     def chunk(self, episode: int, first: int, last: int) -> dict[str, Tensor]:
         """Frames [first, last) (global indices) of ``episode``: key -> (n, ...)."""
         from lerobot.datasets.video_utils import decode_video_frames
 
-        rows = [self.row_of_index[i] for i in range(first, last)]
-        out = {key: column[rows] for key, column in self.columns.items()}
+        out = {key: column[first:last] for key, column in self.columns.items() if key != "timestamp"}
         ep = self.meta.episodes[episode]
         for key in self.keys:
             if key in self.meta.video_keys:
                 start = ep[f"videos/{key}/from_timestamp"]
-                timestamps = [start + float(self.timestamps[r]) for r in rows]
+                timestamps = [start + float(ts) for ts in self.columns["timestamp"][first:last]]
                 path = Path(self.meta.root) / self.meta.get_video_file_path(episode, key)
                 out[key] = decode_video_frames(path, timestamps, self.dataset.tolerance_s)  # default backend, as LeRobotDataset
         return out
@@ -129,7 +125,7 @@ def load_or_build_store(
     done = json.loads(progress.read_text())["episodes_done"] if progress.is_file() and partial.is_file() else 0
     mode = "r+" if done else "w+"
     table = np.lib.format.open_memmap(partial, mode=mode, dtype=np.float32, shape=(bounds.num_frames, dim))
-    reader = EpisodeFrameReader(dataset, keys)
+    reader = EpisodeFrameReader(dataset, keys, bounds.num_frames)
     episodes = dataset.meta.episodes
     starts, ends = list(episodes["dataset_from_index"]), list(episodes["dataset_to_index"])
     todo = sum(ends[e] - starts[e] for e in range(done, len(starts)))

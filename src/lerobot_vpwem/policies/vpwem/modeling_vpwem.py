@@ -23,6 +23,7 @@ from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
 from torch.profiler import record_function  # labels for benchmarks/profile_step.py; no cost when not profiling
 
+from lerobot_vpwem.data.episodes import EpisodeBounds
 from lerobot_vpwem.nn.compressor import CompressorState, ContextualMemoryCompressor
 from lerobot_vpwem.nn.denoiser import CausalTransformerDenoiser, MemoryConditionedDenoiser
 from lerobot_vpwem.nn.ema import ExponentialMovingAverage
@@ -266,13 +267,8 @@ class VpwemPolicy(PreTrainedPolicy):
         def normalize(raw: dict[str, Tensor]) -> dict[str, Tensor]:
             return normalizer(create_transition(observation=raw))[TransitionKey.OBSERVATION]
 
-        def encode(observation: dict[str, Tensor]) -> Tensor:
-            was_training = encoder.training
-            encoder.eval()
-            try:
-                return encoder({k: v.to(device) for k, v in observation.items()})
-            finally:
-                encoder.train(was_training)
+        def encode(observation: dict[str, Tensor]) -> Tensor:  # the frozen encoder is always in eval mode
+            return encoder({k: v.to(device) for k, v in observation.items()})
 
         dataset = LeRobotDataset(meta.repo_id, root=meta.root)
         root = Path(config.embedding_store_dir) if config.embedding_store_dir else default_store_dir()
@@ -471,8 +467,7 @@ def _warn_if_history_is_cut(config: VpwemConfig, dataset_meta) -> None:
     """One warning when training histories are shorter than the dataset's longest episode."""
     if not config.use_episodic_memory:
         return
-    lengths = list(dataset_meta.episodes["length"]) if "length" in dataset_meta.episodes.column_names else []
-    longest = max(lengths) if lengths else 0
+    longest = EpisodeBounds.from_meta(dataset_meta).longest_episode
     history = config.max_history_frames if config.uses_embedding_store else config.delta_window_history
     if history is None or history >= longest:
         return
