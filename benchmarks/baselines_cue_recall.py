@@ -27,7 +27,7 @@ import baselines
 import runner
 from runner import Budget, Task, Variant
 
-from lerobot_vpwem.experiment import CUE_RECALL_CPU_FLAGS
+from presets import CUE_RECALL_CPU_FLAGS
 
 BUDGETS = {
     "smoke": Budget(episodes=3, steps=4, batch_size=4, seeds=(1,), eval_episodes=2),

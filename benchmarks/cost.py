@@ -34,7 +34,7 @@ import torch
 
 from train_speed import step_times
 
-from lerobot_vpwem.experiment import BIN, machine
+from lerobot_cli import BIN, machine
 
 RATIO = 20
 BASE = (
@@ -79,25 +79,59 @@ def peak_rss_of(command: list[str], log: Path) -> tuple[float, float]:
     return time.time() - start, int(result.stdout.strip().splitlines()[-1]) / 1024
 
 
-def inference_latency(checkpoint: Path, steps: tuple[int, ...]) -> dict:
-    """Seconds per decision (a select_action call that denoises) at the given episode steps, batch 1."""
+INFERENCE_ROWS = ("DP L=2", "DP-VPWEM two-stage")  # same encoder and denoiser, with and without memory
+INFERENCE_STEPS = (10, 100, 1000)
+
+
+def paired_inference_latency(checkpoints: dict[str, Path], steps: tuple[int, ...] = INFERENCE_STEPS) -> dict:
+    """Seconds per decision (a select_action call that denoises) at the given episode steps, batch 1, raw
+    frames. The policies run interleaved, one call each per env step, so machine noise hits them alike."""
     from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy
 
-    policy = VpwemPolicy.from_pretrained(checkpoint).eval()
-    frame = {key: torch.rand(1, *ft.shape) for key, ft in policy.config.input_features.items()}
-    period = policy.config.n_action_steps
-    times, out = {}, {}
-    policy.reset()
+    policies = {name: VpwemPolicy.from_pretrained(path).eval() for name, path in checkpoints.items()}
+    frames = {name: {k: torch.rand(1, *ft.shape) for k, ft in p.config.input_features.items()} for name, p in policies.items()}
+    times = {name: {} for name in policies}
     with torch.inference_mode():
-        for t in range(max(steps) + period):
-            start = time.perf_counter()
-            policy.select_action(frame)
-            if t % period == 0:
-                times[t] = time.perf_counter() - start
-    for target in steps:
-        near = [v for t, v in times.items() if abs(t - target) <= 2 * period]
-        out[str(target)] = round(statistics.median(near), 4)
+        for name, policy in policies.items():  # warm-up (first calls allocate and pick kernels), then fresh episodes
+            for _ in range(4 * policy.config.n_action_steps):
+                policy.select_action(frames[name])
+            policy.reset()
+        for t in range(max(steps) + 16):
+            for name, policy in policies.items():
+                start = time.perf_counter()
+                policy.select_action(frames[name])
+                if t % policy.config.n_action_steps == 0:
+                    times[name][t] = time.perf_counter() - start
+    out = {}
+    for name, policy in policies.items():
+        window = 2 * policy.config.n_action_steps
+        out[name] = {str(s): round(statistics.median(v for t, v in times[name].items() if abs(t - s) <= window), 4) for s in steps}
     return out
+
+
+def episode_age_latency(checkpoint: Path, old_step: int = 1000, decisions: int = 20) -> dict:
+    """Seconds per decision of one checkpoint at episode step ~10 and at ~``old_step``, measured interleaved
+    on two instances (a young one reset every few decisions, an old one advanced to ``old_step`` first), so
+    the ratio is free of the machine's drift over the run."""
+    from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy
+
+    young, old = (VpwemPolicy.from_pretrained(checkpoint).eval() for _ in range(2))
+    frame = {k: torch.rand(1, *ft.shape) for k, ft in young.config.input_features.items()}
+    period = young.config.n_action_steps
+    times = {"young": [], "old": []}
+    with torch.inference_mode():
+        for _ in range(old_step):
+            old.select_action(frame)
+        while len(times["old"]) < decisions:
+            young.reset()
+            for t in range(3 * period):  # decisions at steps 0, period, 2 * period: around step 10
+                for name, policy in (("young", young), ("old", old)):
+                    start = time.perf_counter()
+                    policy.select_action(frame)
+                    if t % period == 0 and t > 0:
+                        times[name].append(time.perf_counter() - start)
+    young_s, old_s = statistics.median(times["young"]), statistics.median(times["old"])
+    return {"young_s": round(young_s, 4), "old_s": round(old_s, 4), "old_step": old_step, "ratio": round(old_s / young_s, 3)}
 
 
 def main() -> None:
@@ -162,9 +196,13 @@ def main() -> None:
         policy = VpwemPolicy.from_pretrained(measured["checkpoint"])
         measured["params"] = sum(p.numel() for p in policy.model.parameters())
         measured["trainable_params"] = sum(p.numel() for p in policy.trainable_parameters())
-        measured["inference_s"] = inference_latency(Path(measured["checkpoint"]), (10, 100, 1000)) if row["name"] in (
-            "DP L=2", "DP-VPWEM two-stage") else None
         results[row["name"]] = {**row, **measured}
+        results_path.write_text(json.dumps(results, indent=2, default=str))
+    if all(name in results for name in INFERENCE_ROWS) and not results[INFERENCE_ROWS[0]].get("inference_s"):
+        latency = paired_inference_latency({name: Path(results[name]["checkpoint"]) for name in INFERENCE_ROWS})
+        for name, values in latency.items():
+            results[name]["inference_s"] = values
+        results[INFERENCE_ROWS[1]]["episode_age"] = episode_age_latency(Path(results[INFERENCE_ROWS[1]]["checkpoint"]))
         results_path.write_text(json.dumps(results, indent=2, default=str))
     report(results, args, machine())
 
@@ -213,6 +251,11 @@ def report(results: dict, args, hardware: str) -> None:
             f"| {name} | {r['data']} | {r['params'] / 1e6:.2f}M ({r['trainable_params'] / 1e6:.2f}M) | {r['peak_rss_mib']} "
             f"({ratio_rss:.2f}x) | {r['data_s']:.3f} + {r['updt_s']:.3f} = {step:.3f} ({ratio_step:.2f}x) | {store} | {inference} |"
         )
+    for name, r in results.items():
+        if r.get("episode_age"):
+            age = r["episode_age"]
+            lines += ["", f"{name}, one decision at episode step ~{age['old_step']} vs ~10, the same checkpoint on two "
+                      f"instances interleaved (drift-free): {age['old_s']:.3f} s vs {age['young_s']:.3f} s = {age['ratio']:.2f}x."]
     text = "\n".join(lines)
     (args.out / "results.md").write_text(text + "\n")
     print(text)

@@ -31,7 +31,7 @@ import train_speed
 from runner import _dataset
 
 from lerobot_vpwem.data.in_memory import InMemoryLeRobotDataset
-from lerobot_vpwem.experiment import machine
+from lerobot_cli import machine
 
 REGIONS = (
     "vpwem.encode_window",

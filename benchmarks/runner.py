@@ -9,6 +9,7 @@ results are already there, so a long benchmark can be resumed.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
 import shutil
@@ -18,10 +19,11 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+from lerobot.configs.policies import PreTrainedConfig
 from tqdm import tqdm
 
 from lerobot_vpwem.envs.collect import collect_dataset
-from lerobot_vpwem.experiment import EVAL_SEED, lerobot_eval, lerobot_train, machine, mean_std
+from lerobot_cli import EVAL_SEED, lerobot_eval, lerobot_train, machine, mean_std
 
 
 @dataclass(frozen=True)
@@ -57,9 +59,18 @@ class Variant:
         return re.sub(r"[^a-z0-9]+", "_", self.name.lower()).strip("_")
 
     def all_flags(self, base_flags: tuple[str, ...], task: Task) -> list[str]:
-        if self.policy_type in VPWEM_FAMILY:
-            return [*base_flags, *task.policy_flags, *self.flags]
-        return list(self.flags)
+        """The benchmark's and the task's flags that this policy type has a field for, then the variant's own
+        (e.g. a transformer-denoiser width does not go to ``mail_vpwem``, whose config has no such field)."""
+        if self.policy_type not in VPWEM_FAMILY:
+            return list(self.flags)
+        fields = {f.name for f in dataclasses.fields(PreTrainedConfig.get_choice_class(self.policy_type))}
+        shared = [flag for flag in (*base_flags, *task.policy_flags) if _policy_field(flag) in fields]
+        return [*shared, *self.flags]
+
+
+def _policy_field(flag: str) -> str:
+    """``--policy.dim_model=64`` -> ``dim_model``."""
+    return flag.removeprefix("--policy.").split("=", 1)[0].split(".", 1)[0]
 
 
 @dataclass(frozen=True)
@@ -87,6 +98,7 @@ def parse_args(
     parser.add_argument(
         "--keep-checkpoints", action="store_true", help="keep each run's final checkpoint (e.g. for memory_probe.py)"
     )
+    parser.add_argument("--device", default="cpu", help="torch device of every training and evaluation (cpu, cuda, ...)")
     parser.add_argument(
         "--trainer",
         choices=("lerobot-train", "lerobot-vpwem-train"),
@@ -141,6 +153,7 @@ def run(
     for task, variant, seed in tqdm(plan, desc=title, unit="run"):
         if (task.name, variant.name, seed, budget.steps) in done:
             continue
+        label = f"{variant.name} seed {seed}"
         dataset = _dataset(task, budget, out, results)
         results_path.write_text(json.dumps(results, indent=2))
         run_dir = out / task.name / f"{variant.slug}_seed{seed}_steps{budget.steps}"  # --steps runs do not clash
@@ -150,15 +163,19 @@ def run(
             stage1_flags = [*base_flags, *task.policy_flags, *variant.stage1_flags, *budget.flags]
             stage1, train_s = lerobot_train(
                 dataset, run_dir / "stage1", budget.steps, budget.batch_size, seed, stage1_flags,
-                policy_type=variant.policy_type, entry_point=args.trainer,
+                policy_type=variant.policy_type, entry_point=args.trainer, device=args.device,
+                label=f"train stage 1 {label}",
             )
             flags.append(f"--policy.frozen_encoder_path={stage1}")
         checkpoint, seconds = lerobot_train(
             dataset, run_dir / "train", budget.steps, budget.batch_size, seed, flags, policy_type=variant.policy_type,
-            entry_point=args.trainer,
+            entry_point=args.trainer, device=args.device, label=f"train {label}",
         )
         train_s += seconds
-        evaluation = lerobot_eval(checkpoint, run_dir / "eval", task.env_flags(), budget.eval_episodes)
+        evaluation = lerobot_eval(
+            checkpoint, run_dir / "eval", task.env_flags(), budget.eval_episodes, device=args.device,
+            label=f"eval {label}",
+        )
         extra = after_eval(checkpoint, task) if after_eval is not None else {}
         results["runs"].append(
             {
@@ -175,6 +192,7 @@ def run(
                 "train_s": round(train_s, 1),
                 "eval_s": evaluation["eval_s"],
                 "trainer": args.trainer,
+                "device": args.device,
                 **extra,
             }
         )
@@ -198,7 +216,7 @@ def _dataset(task: Task, budget: Budget, out: Path, results: dict) -> Path:
     if root.exists() and str(root) in results["datasets"]:
         return root
     shutil.rmtree(root, ignore_errors=True)
-    root, expert_success = collect_dataset(task.env_type, root, budget.episodes, seed=0, progress=False, **task.env)
+    root, expert_success = collect_dataset(task.env_type, root, budget.episodes, seed=0, **task.env)
     results["datasets"][str(root)] = {"task": task.name, "episodes": budget.episodes, "expert_success": expert_success}
     return root
 

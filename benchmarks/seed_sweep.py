@@ -1,4 +1,4 @@
-"""Seed sweep on CueRecall (delay 38): does VPWEM learn to use its memory on every training seed?
+"""Seed sweep on CueRecall (delay 38 / 100): does VPWEM learn to use its memory on every training seed?
 
 Trains K seeds of each hypothesis (a ``Variant``: one change against the default DP-VPWEM) with the shared
 runner (``lerobot-vpwem-train`` by default: same losses as ``lerobot-train``, several times faster here),
@@ -7,8 +7,9 @@ evaluates each with ``lerobot-eval`` on env seeds 10000+, and probes each final 
 (how far the cue moves the memory, relative to its norm) at the step before the go step. A run that failed
 to use its memory shows chance success and a cue shift near 0 (see ``docs/memory_sweep.md``).
 
-    python benchmarks/seed_sweep.py                                  # every hypothesis, seeds 1-10
+    python benchmarks/seed_sweep.py                                  # every hypothesis, both delays, seeds 1-10
     python benchmarks/seed_sweep.py --variants "DP-VPWEM" --seeds 1,2,3
+    python benchmarks/seed_sweep.py --tasks cue_recall_delay100 --variants "DP-VPWEM memory batch-norm"
 
 Writes ``--out`` (default ``outputs/seed_sweep``): results.json (every run with its probe numbers), results.md,
 summary.json and success.png; reruns skip finished runs.
@@ -18,15 +19,26 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from dataclasses import replace
+
 import runner
 from lerobot.configs.policies import PreTrainedConfig
 from baselines_cue_recall import TASK
 from memory_probe import load_policy, probe
 from runner import Budget, Task, Variant
 
-from lerobot_vpwem.experiment import CUE_RECALL_CPU_FLAGS, EVAL_SEED
+from lerobot_cli import EVAL_SEED
+from presets import CUE_RECALL_CPU_FLAGS
 
 SEEDS = tuple(range(1, 11))
+# The same task with the go step 100 frames after the cue (episodes of 112 frames, the whole history kept).
+DELAY_100 = replace(
+    TASK,
+    name="cue_recall_delay100",
+    env={**TASK.env, "go_step": 102, "episode_length": 112},
+    policy_flags=tuple(f.replace("max_history_frames=50", "max_history_frames=112") for f in TASK.policy_flags),
+)
+TASKS = {task.name: task for task in (TASK, DELAY_100)}
 BUDGETS = {
     "smoke": Budget(episodes=3, steps=4, batch_size=4, seeds=(1,), eval_episodes=2),
     "quick": Budget(episodes=60, steps=1500, batch_size=32, seeds=SEEDS, eval_episodes=50),
@@ -56,12 +68,12 @@ def probe_memory(checkpoint: Path, task: Task) -> dict:
 
 
 BENCHMARK = runner.Benchmark(
-    title="Seed sweep on CueRecall (delay 38): memory use per training seed",
+    title="Seed sweep on CueRecall: memory use per training seed",
     description=__doc__,
     default_out="outputs/seed_sweep",
     budgets=BUDGETS,
-    tasks={TASK.name: TASK},
-    variants={TASK.name: HYPOTHESES},
+    tasks=TASKS,
+    variants={name: HYPOTHESES for name in TASKS},
     base_flags=CUE_RECALL_CPU_FLAGS,
     chance=1 / 3,
     after_eval=probe_memory,
@@ -80,9 +92,12 @@ def per_seed_table(out: Path) -> None:
 
     runs = json.loads((out / "results.json").read_text())["runs"]
     lines = ["", "Per run (probe at the step before the go step, 10 episodes per target):", "",
-             "| hypothesis | seed | success | probe accuracy | cue shift |", "|---|---|---|---|---|"]
-    for r in sorted(runs, key=lambda r: (r["variant"], r["seed"])):
-        lines.append(f"| {r['variant']} | {r['seed']} | {r['success']:.2f} | {r.get('probe_accuracy', '-')} | {r.get('cue_shift', '-')} |")
+             "| task | hypothesis | steps | seed | success | probe accuracy | cue shift |", "|---|---|---|---|---|---|---|"]
+    for r in sorted(runs, key=lambda r: (r["task"], r["variant"], r["steps"], r["seed"])):
+        lines.append(
+            f"| {r['task']} | {r['variant']} | {r['steps']} | {r['seed']} | {r['success']:.2f} | "
+            f"{r.get('probe_accuracy', '-')} | {r.get('cue_shift', '-')} |"
+        )
     with (out / "results.md").open("a") as handle:
         handle.write("\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -30,7 +30,7 @@ import baselines_cue_recall
 import mikasa_memory
 from runner import Budget, Task, _dataset
 
-from lerobot_vpwem.experiment import lerobot_train, machine
+from lerobot_cli import lerobot_train, machine
 
 CONFIGS: dict[str, tuple[Task, Budget, tuple[str, ...]]] = {
     "mikasa_stock": (mikasa_memory.TASKS["stock"], mikasa_memory.BUDGETS["quick"], mikasa_memory.BASE_FLAGS),

@@ -4,12 +4,12 @@
 #
 #   sudo bash scripts/install_mikasa.sh [VENV]      # VENV defaults to $VPWEM_VENV or ~/.cache/lerobot-vpwem/venv
 #
-# Steps (see docs SIMULATORS.md §0-§1):
+# Steps:
 #  1. Python: mani-skill==3.0.1 (only after a `pip install --dry-run` shows that it adds packages and
 #     changes no installed version), then mikasa-robo-suite==1.0.0 with --no-deps.
 #  2. Vulkan: if SAPIEN cannot create a render system (e.g. a CPU-only Debian 12 box, whose Mesa 22
-#     lavapipe lacks descriptorBindingPartiallyBound), install the §0 system packages if missing and
-#     Mesa 25 lavapipe from bookworm-backports into a private prefix ("Fix A": no system package is
+#     lavapipe lacks descriptorBindingPartiallyBound), install SYSTEM_PACKAGES if missing and
+#     Mesa 25 lavapipe from bookworm-backports into a private prefix (no system package is
 #     replaced), and write $VULKAN_ENV with the VK_ICD_FILENAMES / LD_LIBRARY_PATH exports.
 #     lerobot_vpwem.envs.vulkan reads that file, so Python users need not source it. Skipped when a
 #     (GPU or system) Vulkan driver already works.
@@ -71,6 +71,16 @@ EOF
   "$PY" -m pip install -q "mani-skill==$MANI_SKILL_VERSION" "$OPENCV_PIN"
 fi
 
+# One OpenCV wheel: `opencv-python` (pulled in by sapien) and lerobot's `opencv-python-headless` write the
+# same `cv2` files, and uninstalling either later would delete the other's. Keep the headless one (the
+# simulators only need cv2's array functions); pip then notes sapien's unmet `opencv-python` requirement.
+if [ -n "$(dist_version opencv-python)" ]; then
+  HEADLESS="$(dist_version opencv-python-headless)"
+  log "keeping one OpenCV wheel: removing opencv-python, reinstalling opencv-python-headless${HEADLESS:+==$HEADLESS}"
+  "$PY" -m pip uninstall -q -y opencv-python
+  "$PY" -m pip install -q --force-reinstall --no-deps "opencv-python-headless${HEADLESS:+==$HEADLESS}"
+fi
+
 if [ "$(dist_version mikasa-robo-suite)" != "$MIKASA_VERSION" ]; then
   # --no-deps --ignore-requires-python: mikasa-robo-suite 1.0.0 declares Requires-Python <3.12 and pins
   # mani_skill==3.0.0b15, torch==2.2.1, numpy==1.23.5, gymnasium==0.29.1, huggingface-hub<1.0, ...,
@@ -121,7 +131,7 @@ else
   if system_sapien_ok; then
     log "Vulkan: the system driver works after installing the base packages"
   else
-    # Fix A: Mesa 25 lavapipe (+ the libdrm it needs) from bookworm-backports, unpacked privately.
+    # Mesa 25 lavapipe (+ the libdrm it needs) from bookworm-backports, unpacked privately.
     log "Vulkan: installing Mesa lavapipe from bookworm-backports into $LVP_PREFIX"
     D="$LVP_PREFIX"
     mkdir -p "$D/lists/partial" "$D/archives/partial" "$D/root"
@@ -147,7 +157,7 @@ else
     } >"$TMP_ENV"
     if ! sapien_ok "$TMP_ENV"; then
       rm -f "$TMP_ENV"
-      log "Vulkan: SAPIEN still finds no device with the backports lavapipe; see SIMULATORS.md §1.2"
+      log "Vulkan: SAPIEN still finds no device with the backports lavapipe (check VK_ICD_FILENAMES and vulkaninfo)"
       exit 1
     fi
     mv "$TMP_ENV" "$VULKAN_ENV"

@@ -12,13 +12,15 @@ from pathlib import Path
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
-from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig
+from lerobot_vpwem.policies.vpwem.configuration_vpwem import MemoryPolicyConfig, VpwemConfig
 from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy
 
 STATE_DIM, ACTION_DIM = 5, 2
 
 
-def tiny_config(images: bool = False, config_cls: type[VpwemConfig] = VpwemConfig, **overrides) -> VpwemConfig:
+def tiny_config(
+    images: bool = False, config_cls: type[MemoryPolicyConfig] = VpwemConfig, **overrides
+) -> MemoryPolicyConfig:
     features = {"observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,))}
     if images:
         features["observation.images.cam"] = PolicyFeature(FeatureType.VISUAL, (3, 24, 24))
@@ -27,8 +29,6 @@ def tiny_config(images: bool = False, config_cls: type[VpwemConfig] = VpwemConfi
         output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
         device="cpu",
         dim_model=32,
-        denoiser_layers=2,
-        denoiser_heads=2,
         compressor_heads=2,
         cache_size=4,
         max_history_frames=24,
@@ -37,6 +37,8 @@ def tiny_config(images: bool = False, config_cls: type[VpwemConfig] = VpwemConfi
         spatial_softmax_num_keypoints=8,
         vision_backbone="resnet18",
     )
+    if issubclass(config_cls, VpwemConfig):  # the transformer denoiser's own fields
+        kwargs.update(denoiser_layers=2, denoiser_heads=2)
     kwargs.update(overrides)
     return config_cls(**kwargs)
 
@@ -89,8 +91,6 @@ BIN = Path(sys.executable).parent
 TINY_POLICY = [
     "--policy.device=cpu",
     "--policy.dim_model=32",
-    "--policy.denoiser_layers=1",
-    "--policy.denoiser_heads=2",
     "--policy.compressor_heads=2",
     "--policy.spatial_softmax_num_keypoints=8",
     "--policy.max_history_frames=20",
@@ -98,14 +98,19 @@ TINY_POLICY = [
 ]
 
 
-def run_cli(command: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+def run_cli(command: list[str], cwd: Path, extra_env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", **(extra_env or {})}
     result = subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, f"{' '.join(command)}\n--- stdout\n{result.stdout[-4000:]}\n--- stderr\n{result.stderr[-6000:]}"
     return result
 
 
-def cli_train(tmp_path: Path, dataset: Path, out: str, *extra: str, policy_type: str = "vpwem") -> Path:
+TINY_TRANSFORMER_DENOISER = ["--policy.denoiser_layers=1", "--policy.denoiser_heads=2"]  # vpwem only
+
+
+def cli_train(
+    tmp_path: Path, dataset: Path, out: str, *extra: str, policy_type: str = "vpwem", extra_env: dict | None = None
+) -> Path:
     """4 steps of lerobot-train on a local cue_recall dataset, checkpoints at steps 2 and 4. Returns the output dir."""
     run_cli(
         [
@@ -120,9 +125,11 @@ def cli_train(tmp_path: Path, dataset: Path, out: str, *extra: str, policy_type:
             "--num_workers=0",
             "--log_freq=1",
             *TINY_POLICY,
+            *(TINY_TRANSFORMER_DENOISER if policy_type == "vpwem" else []),
             *extra,
         ],
         tmp_path,
+        extra_env,
     )
     return tmp_path / out
 

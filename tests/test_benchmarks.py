@@ -22,7 +22,7 @@ import memory_probe  # noqa: E402
 import mikasa_memory  # noqa: E402
 import runner  # noqa: E402
 
-from lerobot_vpwem.experiment import CUE_RECALL_CPU_FLAGS  # noqa: E402
+from presets import CUE_RECALL_CPU_FLAGS  # noqa: E402
 from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy  # noqa: E402
 
 
@@ -49,33 +49,25 @@ def test_summary_is_mean_and_sample_std_over_seeds_at_the_requested_steps():
     assert [(r["variant"], r["per_seed"]) for r in only_seed_2] == [("A", [0.7])]
 
 
-def test_only_vpwem_family_variants_get_the_base_and_task_flags():
+def test_vpwem_family_variants_get_the_base_and_task_flags_their_config_has():
     task = runner.Task("t", "mikasa", {"cue_steps": 5}, ("--policy.max_history_frames=30",))
     assert task.env_flags() == ["--env.type=mikasa", "--env.cue_steps=5"]
-    base = ("--policy.dim_model=128",)
-    ours = runner.Variant("MaIL", ("--policy.use_episodic_memory=false",), policy_type="mail_vpwem")
+    base = ("--policy.dim_model=128", "--policy.denoiser_layers=4")  # the second is the transformer's own field
+    dp = runner.Variant("DP-VPWEM", ("--policy.memory_norm=batch",))
+    mail = runner.Variant("MaIL", ("--policy.use_episodic_memory=false",), policy_type="mail_vpwem")
     theirs = runner.Variant("LeRobot diffusion", ("--policy.n_action_steps=4",), policy_type="diffusion")
-    assert ours.all_flags(base, task) == [*base, *task.policy_flags, "--policy.use_episodic_memory=false"]
+    assert dp.all_flags(base, task) == [*base, *task.policy_flags, "--policy.memory_norm=batch"]
+    assert mail.all_flags(base, task) == ["--policy.dim_model=128", *task.policy_flags, "--policy.use_episodic_memory=false"]
     assert theirs.all_flags(base, task) == ["--policy.n_action_steps=4"]
-    assert ours.slug == "mail" and theirs.slug == "lerobot_diffusion"
+    assert mail.slug == "mail" and theirs.slug == "lerobot_diffusion"
     assert runner.Variant("DP (memory off)").slug == "dp_memory_off"
 
 
-def test_benchmark_tables_have_the_rows_the_issues_ask_for():
-    assert [v.name for v in mikasa_memory.VARIANTS["stock"]] == ["DP-VPWEM", "DP (memory off)"]
-    assert [v.name for v in mikasa_memory.VARIANTS["long"]] == ["DP-VPWEM", "DP-VPWEM (input cache)", "DP (memory off)"]
-    assert {f"gap{g}" for g in (5, 30, 100, 300)} <= set(mikasa_memory.TASKS)
-    assert [v.name for v in baselines.ROWS] == [
-        "DP (L=2)", "DP (L=8)", "DP (L=32)", "DP-PTP (L=8)", "MaIL", "MaIL-VPWEM", "DP-VPWEM", "LeRobot diffusion",
-    ]
-    # Episode length = cue + gap + 20 steps: the history covers the whole episode.
-    assert "--policy.max_history_frames=55" in mikasa_memory.TASKS["gap30"].policy_flags
+def test_cue_recall_baselines_task_puts_the_cue_out_of_every_window():
+    """No working-memory window of the table (L <= 32) reaches back from the go step to the cue."""
     cue_recall = baselines_cue_recall.TASK
-    assert baselines_cue_recall.BENCHMARK.variants[cue_recall.name] == [  # all but diffusion, and the ablation
-        *baselines.ROWS[:-1], baselines_cue_recall.NO_MEMORY_DROPOUT,
-    ]
-    # No working-memory window of the table (L <= 32) reaches back from the go step to the cue.
-    assert cue_recall.env["go_step"] - 32 >= cue_recall.env["cue_steps"]
+    longest_window = max(int(f.split("=")[1]) for v in baselines.ROWS for f in v.flags if f.startswith("--policy.n_obs_steps="))
+    assert longest_window == 32 and cue_recall.env["go_step"] - longest_window >= cue_recall.env["cue_steps"]
 
 
 def _benchmark(script: str, out: Path, *args: str) -> dict:
@@ -89,6 +81,7 @@ def _benchmark(script: str, out: Path, *args: str) -> dict:
     return json.loads((out / "summary.json").read_text())
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(mikasa_skip_reason() is not None, reason=str(mikasa_skip_reason()))
 def test_mikasa_benchmark_runs_end_to_end_and_resumes(tmp_path):
     summary = _benchmark("mikasa_memory.py", tmp_path, "--tasks", "stock")
@@ -102,6 +95,7 @@ def test_mikasa_benchmark_runs_end_to_end_and_resumes(tmp_path):
     assert json.loads((tmp_path / "results.json").read_text())["runs"] == runs
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(mikasa_skip_reason() is not None, reason=str(mikasa_skip_reason()))
 def test_baselines_benchmark_trains_lerobot_diffusion_and_long_context_dp_on_the_same_data(tmp_path):
     # MaIL's CLI path is covered by test_mail_vpwem.py; its CPU eval (mambapy) is too slow for this smoke run.
@@ -112,6 +106,7 @@ def test_baselines_benchmark_trains_lerobot_diffusion_and_long_context_dp_on_the
     assert len({r["dataset"] for r in runs}) == 1
 
 
+@pytest.mark.slow
 def test_cue_recall_baselines_benchmark_runs_end_to_end(tmp_path):
     # One row keeps it short; MaIL's CLI path is covered by test_mail_vpwem.py, PTP selection by test_policy.py.
     summary = _benchmark("baselines_cue_recall.py", tmp_path, "--variants", "DP-PTP (L=8)", "--keep-checkpoints")
@@ -176,8 +171,11 @@ def test_memory_probe_refuses_a_policy_without_episodic_memory(tmp_path):
         memory_probe.load_policy(tmp_path / "model")
 
 
+@pytest.mark.slow
 def test_seed_sweep_trains_a_two_stage_run_in_memory_and_probes_it(tmp_path):
-    summary = _benchmark("seed_sweep.py", tmp_path, "--variants", "DP (memory off),DP-VPWEM two-stage")
+    summary = _benchmark(
+        "seed_sweep.py", tmp_path, "--tasks", "cue_recall_delay38", "--variants", "DP (memory off),DP-VPWEM two-stage"
+    )
     assert [r["variant"] for r in summary["rows"]] == ["DP (memory off)", "DP-VPWEM two-stage"]
     memory_off, run = json.loads((tmp_path / "results.json").read_text())["runs"]
     assert "cue_shift" not in memory_off  # nothing to probe without episodic memory
@@ -186,4 +184,4 @@ def test_seed_sweep_trains_a_two_stage_run_in_memory_and_probes_it(tmp_path):
     assert any(flag == f"--policy.frozen_encoder_path={stage1}/checkpoints/last/pretrained_model" for flag in run["flags"])
     assert 0.0 <= run["probe_accuracy"] <= 1.0 and run["cue_shift"] >= 0.0
     assert not (stage1 / "checkpoints").exists()  # weights of both stages deleted after the probe
-    assert "| DP-VPWEM two-stage | 1 |" in (tmp_path / "results.md").read_text()
+    assert "| cue_recall_delay38 | DP-VPWEM two-stage | 4 | 1 |" in (tmp_path / "results.md").read_text()

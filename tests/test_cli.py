@@ -27,6 +27,7 @@ def test_plugin_is_discovered_without_flags_in_a_fresh_process(tmp_path):
     assert "discovered" in run_cli([sys.executable, "-c", code], tmp_path).stdout
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("obs_type", ["agent_pos", "pixels_agent_pos"])
 def test_train_resume_and_eval_through_the_cli(tmp_path, obs_type):
     dataset, _ = collect_dataset("cue_recall", tmp_path / "data", n_episodes=4, seed=0, obs_type=obs_type, progress=False)
@@ -55,10 +56,13 @@ def test_train_resume_and_eval_through_the_cli(tmp_path, obs_type):
         assert int(weights["ema.num_updates"]) == 6
 
     info = cli_eval(tmp_path, checkpoint, f"--env.obs_type={obs_type}", "--eval.n_episodes=3")
-    text = json.dumps(info)
-    assert "pc_success" in text
+    metrics = info["per_task"][0]["metrics"]
+    assert info["overall"]["n_episodes"] == 3 and len(metrics["successes"]) == 3
+    # CueRecall pays 1 only at a success: the returns must agree with the success flags.
+    assert [r > 0 for r in metrics["sum_rewards"]] == metrics["successes"]
 
 
+@pytest.mark.slow
 def test_memory_off_baseline_trains_with_a_two_frame_history(tmp_path):
     dataset, _ = collect_dataset("cue_recall", tmp_path / "data", n_episodes=3, seed=0, progress=False)
     out = cli_train(tmp_path, dataset, "train", "--policy.use_episodic_memory=false")

@@ -137,8 +137,12 @@ def test_input_cache_receptive_field_is_n_times_s():
     assert last_influenced == LAYERS * CACHE - 1  # frame 0 influences exactly N*S pushes: 0 .. N*S-1
 
 
-def test_determinism_under_seed():
-    a = make_compressor(seed=3)
-    b = make_compressor(seed=3)
-    frames = torch.randn(2, 4, DIM)
-    torch.testing.assert_close(unroll(a, frames)[1][-1], unroll(b, frames)[1][-1])
+def test_dropout_is_in_the_training_pass_only_whatever_the_module_mode():
+    torch.manual_seed(0)
+    compressor = ContextualMemoryCompressor(DIM, LAYERS, TOKENS, CACHE, heads=2, dropout=0.5).train()
+    frames, timesteps, valid = torch.randn(2, 5, DIM), torch.arange(5).expand(2, -1), torch.ones(2, 5, dtype=torch.bool)
+    # push() is the inference pass (and rebuilds the training prefix): no dropout even in train mode.
+    torch.testing.assert_close(unroll(compressor, frames)[1][-1], unroll(compressor, frames)[1][-1], rtol=0, atol=0)
+    assert not torch.allclose(compressor(frames, timesteps, valid), compressor(frames, timesteps, valid))
+    compressor.eval()  # without dropout the training forward is exactly the unrolled inference
+    torch.testing.assert_close(compressor(frames, timesteps, valid), unroll(compressor, frames)[1][-1])

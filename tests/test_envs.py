@@ -308,36 +308,20 @@ def test_collect_reacher_roundtrip(tmp_path):
     np.testing.assert_allclose(ds[0]["observation.state"].numpy(), obs["agent_pos"], rtol=1e-6)
 
 
-def test_collect_cli(tmp_path, capsys):
-    args = [
-        "--env",
-        "cue_recall",
-        "--episodes",
-        "2",
-        "--root",
-        str(tmp_path / "ok"),
-        "--quiet",
-        "--cue-steps",
-        "1",
-    ]
-    assert main(args) == 0
+def test_collect_cli_takes_lerobot_eval_env_flags(tmp_path, capsys):
+    ok = ["--env.type=cue_recall", "--env.cue_steps=1", "--episodes=2", f"--root={tmp_path / 'ok'}", "--progress=false"]
+    assert main(ok) == 0
     assert "expert success 1.000" in capsys.readouterr().out
+    meta = read_dataset(tmp_path / "ok", "local/cue_recall")
+    assert meta.num_episodes == 2
     # A broken expert (huge noise) must fail loudly, while still writing its episodes.
-    bad = [
-        "--env",
-        "cue_recall",
-        "--episodes",
-        "4",
-        "--root",
-        str(tmp_path / "bad"),
-        "--quiet",
-        "--noise",
-        "5",
-    ]
+    bad = ["--env.type=cue_recall", "--episodes=4", f"--root={tmp_path / 'bad'}", "--progress=false", "--noise=5"]
     assert main(bad) == 1
     assert read_dataset(tmp_path / "bad", "local/cue_recall").num_episodes == 4
-    with pytest.raises(SystemExit):
-        main(["--env", "cue_recall", "--episodes", "1", "--root", str(tmp_path / "x"), "--n-targets", "4"])
+    with pytest.raises(SystemExit, match="n_targets"):  # a field the env does not have
+        main(["--env.type=cue_recall", "--env.n_targets=4", "--episodes=1", f"--root={tmp_path / 'x'}"])
+    with pytest.raises(SystemExit, match="no scripted expert"):
+        main(["--env.type=aloha", "--episodes=1", f"--root={tmp_path / 'y'}"])
 
 
 # --- LeRobot plumbing -----------------------------------------------------------------------------------

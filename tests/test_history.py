@@ -3,13 +3,13 @@
 import pytest
 import torch
 
-from lerobot_vpwem.policies.vpwem.history import select_memory_frames, strided_memory_frames
+from lerobot_vpwem.policies.vpwem.history import dense_memory_frames, strided_memory_frames
 
 from helpers import STATE_DIM, history_batch, tiny_policy
 
 
 def pushed(current, history_len=30, n_obs=2, ratio=5, slots=8, choice="first", generator=None):
-    frames = select_memory_frames(torch.tensor([current]), history_len, n_obs, ratio, slots, choice, generator)
+    frames = dense_memory_frames(torch.tensor([current]), slots, n_obs, ratio, history_len, choice, generator)
     return frames.timesteps[0][frames.valid[0]].tolist(), frames
 
 
@@ -60,8 +60,8 @@ def test_inference_memory_equals_training_memory(n_obs):
     memories = []
     with torch.no_grad():
         for t in range(length):
-            policy._observe({"observation.state": episode["observation.state"][:, t]})
-            memories.append((policy._memory.compressor.memory.clone(), policy._memory.window.clone()))
+            policy.observe({"observation.state": episode["observation.state"][:, t]})
+            memories.append((policy.memory_state.compressor_state.memory.clone(), policy.memory_state.window.clone()))
         for t in [0, 1, 4, 7, 13, 19]:
             batch = history_batch(policy.config, episode, torch.tensor([t]))
             working, episodic, _ = policy.encode_history(batch)
@@ -91,8 +91,8 @@ def test_strided_training_memory_equals_inference_at_the_inference_phase(n_obs):
     memories = []
     with torch.no_grad():
         for t in range(length):
-            policy._observe({"observation.state": episode["observation.state"][:, t]})
-            memories.append(policy._memory.compressor.memory.clone())
+            policy.observe({"observation.state": episode["observation.state"][:, t]})
+            memories.append(policy.memory_state.compressor_state.memory.clone())
         for t in range(n_obs, length, ratio):
             _, episodic, _ = policy.encode_history(history_batch(policy.config, episode, torch.tensor([t])))
             torch.testing.assert_close(episodic, memories[t], atol=1e-5, rtol=1e-4)

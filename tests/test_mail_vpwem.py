@@ -166,6 +166,7 @@ def test_save_load_round_trip_gives_identical_actions(tmp_path):
     assert_same_actions(policy, loaded, [frame() for _ in range(12)])
 
 
+@pytest.mark.slow
 def test_train_and_eval_through_the_cli(tmp_path):
     dataset, _ = collect_dataset("cue_recall", tmp_path / "data", n_episodes=3, seed=0, progress=False)
     out = cli_train(
@@ -175,4 +176,5 @@ def test_train_and_eval_through_the_cli(tmp_path):
     config = json.loads((checkpoint / "config.json").read_text())
     assert config["type"] == "mail_vpwem" and config["mamba_layers"] == 1
     info = cli_eval(tmp_path, checkpoint, "--eval.n_episodes=2")
-    assert "pc_success" in json.dumps(info)
+    metrics = info["per_task"][0]["metrics"]
+    assert info["overall"]["n_episodes"] == 2 and [r > 0 for r in metrics["sum_rewards"]] == metrics["successes"]

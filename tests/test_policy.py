@@ -1,12 +1,14 @@
 """VpwemPolicy: denoiser masks, EMA, stateful inference, save/load, determinism and input errors."""
 
+from pathlib import Path
+
 import pytest
 import torch
 
 from lerobot_vpwem.nn.denoiser import condition_visibility_mask
 from lerobot_vpwem.nn.ema import ExponentialMovingAverage
 from lerobot_vpwem.policies.mail_vpwem.modeling_mail_vpwem import MailVpwemPolicy
-from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy
+from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy, select_by_past_actions
 
 from helpers import ACTION_DIM, STATE_DIM, assert_same_actions, frame, tiny_config, tiny_policy, train_batch
 
@@ -83,7 +85,8 @@ def test_ema_tracks_online_weights_and_is_used_for_inference():
         torch.testing.assert_close(p_ema, first_decay * p_old + (1 - first_decay) * p_new)
     assert int(policy.ema.num_updates) == 1
     assert policy.inference_model is policy.ema.model
-    assert tiny_policy(use_ema=False).inference_model is not None
+    without_ema = tiny_policy(use_ema=False)
+    assert without_ema.inference_model is without_ema.model
 
 
 def test_ema_decay_warms_up_to_its_cap():
@@ -100,11 +103,11 @@ def test_select_action_queue_and_reset(policy_cls, extra):
     policy = tiny_policy(policy_cls=policy_cls, n_action_steps=4, chunk_size=6, **extra).eval()
     actions = [policy.select_action(frame()) for _ in range(9)]
     assert all(a.shape == (2, ACTION_DIM) for a in actions)
-    assert int(policy._memory.step[0]) == 8
+    assert int(policy.memory_state.step[0]) == 8
     assert policy.episodic_memory.shape == (2, policy.config.n_memory_tokens, policy.config.dim_model)
     assert policy.predict_action_chunk(frame()).shape == (2, 4, ACTION_DIM)
     policy.reset()
-    assert policy._memory is None and len(policy._action_queue) == 0 and policy.episodic_memory is None
+    assert policy.memory_state is None and policy.queued_actions == 0 and policy.episodic_memory is None
 
 
 def test_per_step_state_size_is_constant():
@@ -112,8 +115,8 @@ def test_per_step_state_size_is_constant():
     sizes = []
     for _ in range(40):
         policy.select_action(frame())
-        memory = policy._memory
-        tensors = [memory.window, *vars(memory.compressor).values()]
+        memory = policy.memory_state
+        tensors = [memory.window, *vars(memory.compressor_state).values()]
         sizes.append(sum(t.numel() for t in tensors))
     assert len(set(sizes)) == 1
 
@@ -237,27 +240,23 @@ def test_loss_includes_the_past_action_tokens():
 
 
 def test_ptp_selection_executes_the_sample_that_agrees_with_the_executed_past():
-    policy = tiny_policy(n_obs_steps=3, ptp_num_samples=3).eval()
-    for _ in range(5):
-        policy._observe(frame(2))
     executed = torch.randn(2, 2, ACTION_DIM)
-    policy._executed = executed
-    samples = torch.randn(2, 3, policy.config.n_action_tokens, ACTION_DIM)
+    samples = torch.randn(2, 3, 10, ACTION_DIM)
     samples[0, 2, :2] = executed[0]  # row 0: sample 2 agrees; row 1: sample 1 agrees
     samples[1, 1, :2] = executed[1]
-    chosen = policy._select_by_past_actions(samples)
+    chosen = select_by_past_actions(samples, executed, step=torch.tensor([4, 4]), n_past=2)
     torch.testing.assert_close(chosen[0], samples[0, 2])
     torch.testing.assert_close(chosen[1], samples[1, 1])
-    policy.reset()
-    policy._observe(frame(2))  # episode start: nothing executed yet -> sample 0
-    torch.testing.assert_close(policy._select_by_past_actions(samples), samples[:, 0])
+    # Episode start: nothing executed yet -> sample 0; at step 0 no past step exists, so every sample ties.
+    torch.testing.assert_close(select_by_past_actions(samples, None, torch.tensor([0, 0]), 2), samples[:, 0])
+    torch.testing.assert_close(select_by_past_actions(samples, executed, torch.tensor([0, 0]), 2), samples[:, 0])
 
 
 def test_ptp_select_action_remembers_what_it_returned():
     policy = tiny_policy(n_obs_steps=3, ptp_num_samples=4, n_action_steps=2, chunk_size=4).eval()
     returned = [policy.select_action(frame(2)) for _ in range(5)]
     assert all(a.shape == (2, ACTION_DIM) for a in returned)
-    torch.testing.assert_close(policy._executed, torch.stack(returned[-2:], dim=1))
+    torch.testing.assert_close(policy.executed_actions, torch.stack(returned[-2:], dim=1))
     with pytest.raises(ValueError, match="n_obs_steps"):
         tiny_config(n_obs_steps=1, ptp_num_samples=2)
 
@@ -286,9 +285,54 @@ def test_memory_batch_norm_reads_a_normalised_memory_and_is_off_by_default():
     policy.eval().reset()
     for _ in range(8):
         policy.select_action(frame(batch_size=3))
-    raw = policy._memory.compressor.memory
+    raw = policy.memory_state.compressor_state.memory
     norm = policy.inference_model.memory_norm
     expected = (raw - norm.running_mean) / torch.sqrt(norm.running_var + norm.eps) * norm.weight + norm.bias
     torch.testing.assert_close(policy.episodic_memory, expected)  # what the denoiser reads
     with pytest.raises(ValueError, match="memory_norm"):
         tiny_policy(memory_norm="layer")
+
+
+def test_select_action_and_predict_action_chunk_drivers_keep_the_same_memory():
+    """Each call observes exactly one frame, so a driver that only calls predict_action_chunk (one per tick)
+    and one that only calls select_action hold the same memory after the same frames."""
+    frames = [frame() for _ in range(11)]
+    by_action, by_chunk = tiny_policy(n_action_steps=4).eval(), tiny_policy(n_action_steps=4).eval()
+    for f in frames:
+        by_action.select_action(f)
+        by_chunk.predict_action_chunk(f)
+    a, b = by_action.memory_state, by_chunk.memory_state
+    assert int(a.step[0]) == int(b.step[0]) == len(frames) - 1
+    torch.testing.assert_close(a.window, b.window)
+    torch.testing.assert_close(by_action.episodic_memory, by_chunk.episodic_memory)
+
+
+def test_an_episode_longer_than_any_training_episode_warns_once_until_reset(caplog):
+    policy = tiny_policy().eval()
+    policy.config.longest_training_episode = 5
+    for _ in range(5):
+        policy.select_action(frame())
+    assert not caplog.records
+    for _ in range(4):
+        policy.select_action(frame())
+    assert len([r for r in caplog.records if "longest training episode (5 frames)" in r.getMessage()]) == 1
+    policy.reset()
+    for _ in range(3):
+        policy.select_action(frame())
+    assert len(caplog.records) == 1
+
+
+def test_lerobots_async_policy_server_refuses_vpwem():
+    """The server drops observations (similar ones, already-predicted steps) before predict_action_chunk, so a
+    memory would count messages, not control ticks: that mode must stay refused for the VPWEM family."""
+    import importlib.util
+
+    import lerobot
+
+    # Read the constants module itself: the package's __init__ needs the optional grpcio.
+    path = Path(lerobot.__file__).parent / "async_inference" / "constants.py"
+    spec = importlib.util.spec_from_file_location("policy_server_constants", path)
+    constants = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(constants)
+    assert "diffusion" in constants.SUPPORTED_POLICIES  # the list is still where this test reads it
+    assert not {"vpwem", "mail_vpwem"} & set(constants.SUPPORTED_POLICIES)

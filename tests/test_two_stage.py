@@ -23,7 +23,7 @@ from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig
 from lerobot_vpwem.policies.vpwem.embedding_store import STORE_FILE
 from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy
 
-from helpers import BIN, TINY_POLICY, run_cli
+from helpers import BIN, TINY_POLICY, TINY_TRANSFORMER_DENOISER, run_cli
 
 LENGTHS = [23, 9, 31]  # episodes of different lengths: gathering must respect every edge
 SMALL = dict(
@@ -131,6 +131,7 @@ def test_stage2_loads_the_stage1_ema_encoder_frozen(aloha, stage1, tmp_path):
     assert not weights["model.encoder.fuse.0.weight"].equal(weights["ema.model.encoder.fuse.0.weight"])
     assert not any(p.requires_grad for p in policy.model.encoder.parameters())
     assert all(p.requires_grad for p in policy.trainable_parameters())
+    assert not policy.model.encoder.training  # already at construction: a store built then uses the centre crop
     policy.train()
     assert not policy.model.encoder.training and policy.model.denoiser.training
 
@@ -257,7 +258,7 @@ def _logged_losses(stdout: str) -> list[str]:
 def test_two_stage_through_lerobot_train_and_the_in_memory_path(aloha, tmp_path):
     common = [
         "--policy.type=vpwem", "--dataset.repo_id=local/aloha_synthetic", f"--dataset.root={aloha}", "--steps=3",
-        "--save_freq=3", "--batch_size=4", "--num_workers=0", "--log_freq=1", "--seed=7", *TINY_POLICY,
+        "--save_freq=3", "--batch_size=4", "--num_workers=0", "--log_freq=1", "--seed=7", *TINY_POLICY, *TINY_TRANSFORMER_DENOISER,
         "--policy.resize_shape=[24,32]", f"--policy.embedding_store_dir={tmp_path / 'store'}",
     ]
     run_cli([str(BIN / "lerobot-train"), *common, "--policy.use_episodic_memory=false", f"--output_dir={tmp_path / 's1'}"], tmp_path)
@@ -289,7 +290,7 @@ def test_in_memory_path_gives_stock_losses_end_to_end_and_whole_histories(tmp_pa
     dataset, _ = collect_dataset("cue_recall", tmp_path / "data", n_episodes=4, seed=0, progress=False)
     common = [
         "--policy.type=vpwem", "--dataset.repo_id=local/cue_recall", f"--dataset.root={dataset}", "--steps=3",
-        "--save_freq=3", "--batch_size=4", "--num_workers=0", "--log_freq=1", "--seed=3", *TINY_POLICY,
+        "--save_freq=3", "--batch_size=4", "--num_workers=0", "--log_freq=1", "--seed=3", *TINY_POLICY, *TINY_TRANSFORMER_DENOISER,
     ]
     stock = run_cli([str(BIN / "lerobot-train"), *common, f"--output_dir={tmp_path / 'stock'}"], tmp_path)
     fast = run_cli([str(BIN / "lerobot-vpwem-train"), *common, f"--output_dir={tmp_path / 'fast'}"], tmp_path)

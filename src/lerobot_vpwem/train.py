@@ -26,13 +26,13 @@ from lerobot.scripts import lerobot_train
 
 from lerobot_vpwem.data.episodes import EpisodeBounds
 from lerobot_vpwem.data.in_memory import InMemoryLeRobotDataset
-from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig
+from lerobot_vpwem.policies.vpwem.configuration_vpwem import MemoryPolicyConfig
 
 
 def resolve_whole_history(cfg) -> None:
     """A VPWEM policy without a history cap gets the dataset's longest episode (before the delta windows exist)."""
     policy = cfg.trainable_config
-    if not isinstance(policy, VpwemConfig) or policy.max_history_frames is not None or policy.uses_embedding_store:
+    if not isinstance(policy, MemoryPolicyConfig) or policy.max_history_frames is not None or policy.uses_embedding_store:
         return
     meta = LeRobotDatasetMetadata(cfg.dataset.repo_id, root=cfg.dataset.root, revision=cfg.dataset.revision)
     policy.max_history_frames = max(EpisodeBounds.from_meta(meta).longest_episode, policy.n_obs_steps)

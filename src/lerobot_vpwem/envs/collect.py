@@ -6,21 +6,22 @@ is kept (failures included); the expert's success rate is reported so a broken e
 
 Example::
 
-    lerobot-vpwem-collect --env reacher_memory --episodes 100 --root data/reacher_memory
-    lerobot-vpwem-collect --env mikasa --task RememberColor3-VLA-v0 --cue-steps 3 --empty-steps 30 \
-        --episodes 100 --root data/mikasa_gap30
+    lerobot-vpwem-collect --env.type=reacher_memory --episodes=100 --root=data/reacher_memory
+    lerobot-vpwem-collect --env.type=mikasa --env.task=RememberColor3-VLA-v0 --env.cue_steps=3 \
+        --env.empty_steps=30 --episodes=100 --root=data/mikasa_gap30
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import sys
 import time
 from pathlib import Path
 
-import gymnasium as gym
 import datasets
+import draccus
+from draccus.utils import DecodingError, ParsingError
+import gymnasium as gym
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.factory import make_env_config
@@ -63,7 +64,7 @@ def dataset_features(cfg: EnvConfig, env: gym.Env, video: bool) -> dict[str, dic
 
 
 def collect_dataset(
-    env_name: str,
+    env: str | EnvConfig,
     root: str | Path,
     n_episodes: int,
     seed: int = 0,
@@ -76,23 +77,24 @@ def collect_dataset(
 ) -> tuple[Path, float]:
     """Roll out the scripted expert for ``n_episodes`` (episode ``i`` uses seed ``seed + i``) and save them.
 
-    ``env_kwargs`` are fields of the env's ``EnvConfig`` (``obs_type``, ``cue_steps``, ``go_step``,
-    ``episode_length``, ...). ``noise`` is the relative action noise (default per env, see
-    ``experts.DEFAULT_NOISE``); the executed action is stored. ``root`` must not exist yet.
+    ``env`` is an env type name with ``env_kwargs`` as fields of its ``EnvConfig`` (``obs_type``,
+    ``cue_steps``, ``go_step``, ``episode_length``, ...), or that config itself. ``noise`` is the relative
+    action noise (default per env, see ``experts.DEFAULT_NOISE``); the executed action is stored. ``root`` must not exist yet.
     Returns the dataset root and the expert's success rate.
     """
+    cfg = make_env_config(env, **env_kwargs) if isinstance(env, str) else env
+    env_name = cfg.type
     if env_name not in EXPERTS:
-        raise ValueError(f"unknown env {env_name!r}; expected one of {ENV_NAMES}")
+        raise ValueError(f"env type {env_name!r} has no scripted expert; expected one of {ENV_NAMES}")
     if n_episodes < 1:
         raise ValueError("n_episodes must be >= 1")
-    cfg = make_env_config(env_name, **env_kwargs)
     noise = DEFAULT_NOISE[env_name] if noise is None else noise
-    env = gym.make(cfg.gym_id, disable_env_checker=True, **cfg.gym_kwargs)
-    task = env.unwrapped.task_description
+    gym_env = gym.make(cfg.gym_id, disable_env_checker=True, **cfg.gym_kwargs)
+    task = gym_env.unwrapped.task_description
     dataset = LeRobotDataset.create(
         repo_id=repo_id or f"local/{env_name}",
         fps=cfg.fps,
-        features=dataset_features(cfg, env, video),
+        features=dataset_features(cfg, gym_env, video),
         root=root,
         use_videos=video,
     )
@@ -104,13 +106,13 @@ def collect_dataset(
         bar = tqdm(range(n_episodes), desc=f"collecting {env_name}", unit="ep", disable=not progress)
         for i in bar:
             expert = NoisyExpert(EXPERTS[env_name], noise, seed=seed + i)
-            obs, info = env.reset(seed=seed + i)
+            obs, info = gym_env.reset(seed=seed + i)
             done = False
             while not done:
-                action = expert(env)
+                action = expert(gym_env)
                 frame = {cfg.features_map[key]: value for key, value in obs.items()}
                 dataset.add_frame({**frame, ACTION: action, "task": task})
-                obs, _, terminated, truncated, info = env.step(action)
+                obs, _, terminated, truncated, info = gym_env.step(action)
                 done = terminated or truncated
             successes += bool(info["is_success"])
             dataset.save_episode()
@@ -119,78 +121,42 @@ def collect_dataset(
     finally:
         if bars_were_on:
             datasets.enable_progress_bars()
-    env.close()
+    gym_env.close()
     return Path(dataset.root), successes / n_episodes
 
 
-def _config_fields(env_name: str) -> set[str]:
-    return {f.name for f in dataclasses.fields(EnvConfig.get_choice_class(env_name))}
+@dataclasses.dataclass
+class CollectConfig:
+    """``lerobot-vpwem-collect`` flags. The env takes the same ``--env.type=... --env.<field>=...`` flags as
+    ``lerobot-eval``, so a dataset and its evaluation env are built from one spelling of the task."""
 
-
-# CLI flag -> EnvConfig field, for the task knobs; each applies only to envs whose config has the field.
-_KNOBS = {
-    "task": str,
-    "episode_length": int,
-    "cue_steps": int,
-    "empty_steps": int,
-    "go_step": int,
-    "n_choices": int,
-    "n_targets": int,
-    "target_radius": float,
-    "success_threshold": float,
-    "observation_height": int,
-    "observation_width": int,
-}
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="lerobot-vpwem-collect", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--env", required=True, choices=ENV_NAMES)
-    parser.add_argument("--episodes", type=int, required=True)
-    parser.add_argument("--root", type=Path, required=True, help="dataset directory (must not exist)")
-    parser.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED + i")
-    parser.add_argument("--obs-type", default="agent_pos", choices=("agent_pos", "pixels_agent_pos"))
-    parser.add_argument("--repo-id", default=None, help="default: local/<env>")
-    parser.add_argument(
-        "--noise", type=float, default=None, help=f"relative action noise (default {DEFAULT_NOISE})"
-    )
-    parser.add_argument("--video", action="store_true", help="store images as video instead of PNG frames")
-    parser.add_argument(
-        "--min-success", type=float, default=0.98, help="exit non-zero below this success rate"
-    )
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    for name, kind in _KNOBS.items():
-        parser.add_argument(f"--{name.replace('_', '-')}", type=kind, default=None)
-    return parser
+    env: EnvConfig
+    episodes: int
+    root: Path  # dataset directory; must not exist yet
+    seed: int = 0  # episode i uses seed `seed + i`
+    repo_id: str | None = None  # default: local/<env.type>
+    noise: float | None = None  # relative action noise; default per env (experts.DEFAULT_NOISE)
+    video: bool = False  # store images as video instead of PNG frames
+    min_success: float = 0.98  # exit non-zero below this expert success rate (a broken expert fails loudly)
+    progress: bool = True
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    knobs = {name: getattr(args, name) for name in _KNOBS if getattr(args, name) is not None}
-    unknown = sorted(set(knobs) - _config_fields(args.env))
-    if unknown:
-        parser.error(
-            f"{', '.join('--' + k.replace('_', '-') for k in unknown)} do(es) not apply to --env {args.env}"
-        )
-
+    try:
+        cfg = draccus.parse(config_class=CollectConfig, args=sys.argv[1:] if argv is None else argv)
+    except (DecodingError, ParsingError) as error:  # a wrong flag: the message, not a traceback
+        raise SystemExit(f"lerobot-vpwem-collect: {error}") from None
+    if cfg.env.type not in EXPERTS:
+        raise SystemExit(f"lerobot-vpwem-collect: --env.type={cfg.env.type} has no scripted expert; choose one of {ENV_NAMES}")
     start = time.perf_counter()
     root, rate = collect_dataset(
-        args.env,
-        args.root,
-        args.episodes,
-        args.seed,
-        repo_id=args.repo_id,
-        noise=args.noise,
-        video=args.video,
-        progress=not args.quiet,
-        obs_type=args.obs_type,
-        **knobs,
+        cfg.env, cfg.root, cfg.episodes, cfg.seed, repo_id=cfg.repo_id, noise=cfg.noise, video=cfg.video,
+        progress=cfg.progress,
     )
     elapsed = time.perf_counter() - start
-    print(f"wrote {args.episodes} episodes to {root} in {elapsed:.1f} s; expert success {rate:.3f}")
-    if rate < args.min_success:
-        print(f"error: expert success {rate:.3f} < --min-success {args.min_success}", file=sys.stderr)
+    print(f"wrote {cfg.episodes} episodes to {root} in {elapsed:.1f} s; expert success {rate:.3f}")
+    if rate < cfg.min_success:
+        print(f"error: expert success {rate:.3f} < --min_success {cfg.min_success}", file=sys.stderr)
         return 1
     return 0
 

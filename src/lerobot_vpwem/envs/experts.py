@@ -1,6 +1,6 @@
 """Scripted experts by env type, and relative action noise for more diverse demonstrations.
 
-Noise is scaled by the magnitude of the clean action (SIMULATORS.md §5): plain Gaussian noise keeps an
+Noise is scaled by the magnitude of the clean action: plain Gaussian noise keeps an
 arm from ever coming to rest on its goal, whereas relative noise vanishes as the expert settles.
 """
 

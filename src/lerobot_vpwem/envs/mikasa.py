@@ -17,7 +17,7 @@ layout position is near the centre, so the cubes' orientation and later settling
 depend on the answer.
 
 The RL-layout ``RememberColor*-v0`` tasks are refused: on CPU physics their cubes never come back after
-the empty phase (docs SIMULATORS.md §1.5).
+the empty phase (they are restored to their hidden pose at z = 1000 and stay there).
 
 Observation (``obs_type``):
 
@@ -28,7 +28,8 @@ Observation (``obs_type``):
   answer. MIKASA's own ``state`` mode appends ``oracle_info`` (the answer) and is never used here.
 * ``pixels_agent_pos``: ``pixels`` = RGB of the base camera (HWC uint8) and the same proprio ``agent_pos``.
 
-``info["is_success"]`` uses the strict rule of SIMULATORS.md §5: at the last step the arm rests
+``info["is_success"]`` uses a strict rule (MIKASA's own, below, also counts an arm that rested on the cued
+cube once and then moved on to another): at the last step the arm rests
 (MIKASA's ``is_robot_static(0.2)``) within ``GOAL_THRESH`` (5 cm) of the cued cube, and it never rested
 within that distance of another cube before. ``info["mikasa_success"]`` is MIKASA's own rule: the arm
 rested on the cued cube at some step. Episodes end (``terminated``) at the last step.

@@ -1,4 +1,4 @@
-"""Scripted privileged expert for MIKASA ``RememberColor*-VLA`` (SIMULATORS.md §1.6).
+"""Scripted privileged expert for MIKASA ``RememberColor*-VLA`` (it reads the cued colour from the env).
 
 During the cue and empty phases it commands zero motion (gripper closed), so its own movement, and
 hence every observation up to the moment the cubes reappear, leaks nothing about the cued colour.

@@ -47,41 +47,60 @@ def fifo_append(cache: Tensor, valid: Tensor, entry: Tensor, mask: Tensor, slot_
     return torch.where(row_mask, shifted, cache), torch.where(mask[:, None], new_valid, valid)
 
 
+def attend(attn: nn.MultiheadAttention, query: Tensor, keys: Tensor, key_padding_mask: Tensor, dropout: bool) -> Tensor:
+    """``attn(query, keys, keys)`` for batch-first tensors with its attention dropout switched by ``dropout``,
+    not by the module's train / eval mode. query (B, Q, D), keys (B, K, D), key_padding_mask (B, K) True = skip."""
+    out, _ = F.multi_head_attention_forward(
+        query.transpose(0, 1), keys.transpose(0, 1), keys.transpose(0, 1), attn.embed_dim, attn.num_heads,
+        attn.in_proj_weight, attn.in_proj_bias, attn.bias_k, attn.bias_v, attn.add_zero_attn, attn.dropout,
+        attn.out_proj.weight, attn.out_proj.bias, training=dropout, key_padding_mask=key_padding_mask,
+        need_weights=False,
+    )
+    return out.transpose(0, 1)
+
+
 class CompressorBlock(nn.Module):
     """Pre-LN block: self-attention over (summary cache + queries), cross-attention over frames, FFN."""
 
     def __init__(self, dim: int, heads: int, dropout: float):
         super().__init__()
+        self.dropout = dropout
         self.self_norm = nn.LayerNorm(dim)
         self.self_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
         self.cross_norm = nn.LayerNorm(dim)
         self.cross_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
         self.ffn_norm = nn.LayerNorm(dim)
-        self.ffn = nn.Sequential(
-            nn.Linear(dim, 4 * dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(4 * dim, dim), nn.Dropout(dropout)
-        )
+        self.ffn_in = nn.Linear(dim, 4 * dim)
+        self.ffn_out = nn.Linear(4 * dim, dim)
 
     def forward(
-        self, queries: Tensor, summaries: Tensor, summary_valid: Tensor, frames: Tensor, frames_valid: Tensor
+        self,
+        queries: Tensor,
+        summaries: Tensor,
+        summary_valid: Tensor,
+        frames: Tensor,
+        frames_valid: Tensor,
+        dropout: bool,
     ) -> Tensor:
         """queries (B, M, D); summaries (B, S, M, D); summary_valid (B, S); frames (B, S, D) already
-        projected; frames_valid (B, S). Returns the block output (B, M, D)."""
+        projected; frames_valid (B, S); ``dropout`` on for a training pass only. Returns the output (B, M, D)."""
         batch, slots, n_tokens, dim = summaries.shape
         keys = torch.cat([summaries.reshape(batch, slots * n_tokens, dim), queries], dim=1)  # (B, S*M + M, D)
         keys_valid = torch.cat(
             [summary_valid.repeat_interleave(n_tokens, dim=1), summary_valid.new_ones(batch, n_tokens)], dim=1
         )
         keys = self.self_norm(keys)
-        x = queries + self.self_attn(keys[:, -n_tokens:], keys, keys, key_padding_mask=~keys_valid, need_weights=False)[0]
+        x = queries + attend(self.self_attn, keys[:, -n_tokens:], keys, ~keys_valid, dropout)
 
         # A row whose observation cache is still empty gets no cross-attention update. One slot is unmasked
         # for it so that softmax stays finite (an all-masked row would give NaN forward *and* backward).
         has_frames = frames_valid.any(dim=1)  # (B,)
         safe_valid = frames_valid.clone()
         safe_valid[:, -1] |= ~has_frames
-        cross = self.cross_attn(self.cross_norm(x), frames, frames, key_padding_mask=~safe_valid, need_weights=False)[0]
+        cross = attend(self.cross_attn, self.cross_norm(x), frames, ~safe_valid, dropout)
         x = x + cross * has_frames[:, None, None].to(cross.dtype)
-        return x + self.ffn(self.ffn_norm(x))
+        hidden = F.dropout(F.gelu(self.ffn_in(self.ffn_norm(x))), self.dropout, dropout)  # (B, M, 4D)
+        return x + F.dropout(self.ffn_out(hidden), self.dropout, dropout)
 
 
 class ContextualMemoryCompressor(nn.Module):
@@ -140,7 +159,8 @@ class ContextualMemoryCompressor(nn.Module):
         """Episodic memory after pushing a sequence of frames (training path).
 
         frames (B, K, D), timesteps (B, K), valid (B, K) right-aligned (a row's pushes occupy its last slots).
-        Only the last pass keeps a gradient (and dropout): earlier passes just fill the (detached) caches.
+        Only the last pass keeps a gradient (and, in train mode, dropout): earlier passes just fill the
+        (detached) caches, exactly as :meth:`push` does at inference.
         Returns (B, M, D).
         """
         batch, n_frames = valid.shape
@@ -149,37 +169,33 @@ class ContextualMemoryCompressor(nn.Module):
         if bool((valid[:, :-1] & ~valid[:, 1:]).any()):
             raise ValueError("Memory frames must be right-aligned: a valid slot cannot precede an invalid one.")
         # The prefix only rebuilds what inference would have cached, so it runs as inference does: without
-        # gradient and without dropout (only the last pass is a training pass).
-        was_training = self.training
-        try:
-            self.eval()
-            with torch.no_grad(), record_function("vpwem.compressor_prefix"):
-                state = self.empty_state(batch)
-                first = int(valid.any(dim=0).long().argmax()) if bool(valid.any()) else n_frames
-                for k in range(first, n_frames - 1):  # leading slots that no row uses change nothing: skip
-                    state = self.push(state, frames[:, k], timesteps[:, k], valid[:, k])
-        finally:
-            self.train(was_training)
+        # gradient and without dropout. Only the last pass is a training pass.
+        with torch.no_grad(), record_function("vpwem.compressor_prefix"):
+            state = self.empty_state(batch)
+            first = int(valid.any(dim=0).long().argmax()) if bool(valid.any()) else n_frames
+            for k in range(first, n_frames - 1):  # leading slots that no row uses change nothing: skip
+                state = self.push(state, frames[:, k], timesteps[:, k], valid[:, k])
         with record_function("vpwem.compressor_last_pass"):
             last = valid[:, -1]
             obs_cache, obs_valid = fifo_append(
                 state.obs_cache, state.obs_valid, self.stamp(frames[:, -1], timesteps[:, -1]).detach(), last
             )
             # Rows with no push at all have empty caches here, so this pass yields their empty-memory output too.
-            _, memory = self._compress(obs_cache, obs_valid, state.summaries, state.summary_valid)
+            _, memory = self._compress(obs_cache, obs_valid, state.summaries, state.summary_valid, dropout=self.training)
         return memory
 
     # --- one pass through the blocks ---------------------------------------------------------------------
     def _compress(
-        self, obs_cache: Tensor, obs_valid: Tensor, summaries: Tensor, summary_valid: Tensor
+        self, obs_cache: Tensor, obs_valid: Tensor, summaries: Tensor, summary_valid: Tensor, dropout: bool = False
     ) -> tuple[Tensor, Tensor]:
-        """Returns (entries to cache per block (N, B, M, D), memory (B, M, D))."""
+        """One pass through the blocks (``dropout`` only in a training pass). Returns (entries to cache per
+        block (N, B, M, D), memory (B, M, D))."""
         batch = obs_cache.shape[0]
         frames = self.frame_norm(self.frame_proj(obs_cache))  # (B, S, D)
         x = self.queries.unsqueeze(0).expand(batch, -1, -1)  # (B, M, D)
         cached = []
         for block, block_summaries in zip(self.blocks, summaries, strict=True):
-            out = block(x, block_summaries, summary_valid, frames, obs_valid)
+            out = block(x, block_summaries, summary_valid, frames, obs_valid, dropout)
             cached.append(out if self.cache_mode == "output" else x)
             x = out
         return torch.stack(cached), self.out_proj(self.out_norm(x))

@@ -1,9 +1,9 @@
 """Configuration of MaIL-VPWEM: DP-VPWEM with MaIL's decoder-only Mamba denoiser instead of the transformer.
 
-Everything but the denoiser (encoder, compressor, time structure, diffusion, EMA, optimiser) is VPWEM's and
-keeps its fields. Of the transformer-denoiser fields only ``denoiser_dropout`` is read (as the embedding
-dropout); ``denoiser_layers``, ``denoiser_heads`` and ``denoiser_attn_dropout`` are unused here. With
-``use_episodic_memory=false`` this is the plain MaIL baseline on the same encoder.
+Everything but the denoiser (encoder, compressor, time structure, diffusion, EMA, optimiser) is shared with
+DP-VPWEM (``MemoryPolicyConfig``), ``denoiser_dropout`` (the input-embedding dropout) included; the
+transformer's own fields are not part of this config. With ``use_episodic_memory=false`` this is the plain
+MaIL baseline on the same encoder.
 """
 
 from __future__ import annotations
@@ -13,12 +13,12 @@ from dataclasses import dataclass
 from lerobot.configs import PreTrainedConfig
 
 from lerobot_vpwem.nn.mamba_backend import MAMBA_BACKENDS
-from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig, _choice, _require
+from lerobot_vpwem.policies.vpwem.configuration_vpwem import MemoryPolicyConfig, _choice, _require
 
 
 @PreTrainedConfig.register_subclass("mail_vpwem")
 @dataclass
-class MailVpwemConfig(VpwemConfig):
+class MailVpwemConfig(MemoryPolicyConfig):
     # --- Mamba denoiser (defaults: MaIL as copied in the VPWEM reference code) ------------------------
     mamba_layers: int = 4
     mamba_d_state: int = 16  # N: SSM state size per channel

@@ -1,6 +1,9 @@
 """Configuration of DP-VPWEM: a transformer diffusion policy with working and episodic memory.
 
-Defaults follow Table I of Lei et al. (RA-L 2026) for "DP-VPWEM" unless a comment says otherwise.
+``MemoryPolicyConfig`` holds what every VPWEM-family policy shares (time structure, encoder, compressor,
+diffusion, EMA, optimiser); ``VpwemConfig`` adds the transformer denoiser, ``MailVpwemConfig`` (in
+``policies/mail_vpwem``) the Mamba one, so each policy type takes only the fields it reads. Defaults follow
+Table I of Lei et al. (RA-L 2026) for "DP-VPWEM" unless a comment says otherwise.
 """
 
 from __future__ import annotations
@@ -21,10 +24,9 @@ NOISE_SCHEDULERS = ("DDPM", "DDIM")
 DELTA_WINDOW_HISTORY = 128
 
 
-@PreTrainedConfig.register_subclass("vpwem")
 @dataclass
-class VpwemConfig(PreTrainedConfig):
-    """DP-VPWEM hyperparameters.
+class MemoryPolicyConfig(PreTrainedConfig):
+    """Hyperparameters every VPWEM-family policy shares (not a policy type itself).
 
     Time structure of one decision at env step t (L = ``n_obs_steps``):
     - working memory: embeddings of frames t-L+1 .. t (first-frame padding at the episode start);
@@ -49,9 +51,12 @@ class VpwemConfig(PreTrainedConfig):
     #   per segment at a per-sample phase, `subsample_ratio` times cheaper to load than "dense";
     # "dense": fetch every frame and pick one per segment with `memory_frame_choice`.
     history_sampling: str = "strided"
-    # Frame rate of the training dataset (set from the dataset at training time and saved with the checkpoint):
-    # training samples locate themselves in their episode from `timestamp * dataset_fps`.
+    # What the policy knows about its training data (set from the dataset at training time, saved with the
+    # checkpoint): its frame rate (training samples locate themselves in their episode from
+    # `timestamp * dataset_fps`; the push schedule is in frames) and its longest episode (inference warns once
+    # when an episode runs past it without a reset(): time stamps beyond it were never trained on).
     dataset_fps: float | None = None
+    longest_training_episode: int | None = None
 
     # --- Two-stage training (frozen encoder + embedding store) -------------------------------------
     # Stage 2: path to a stage-1 checkpoint (`.../pretrained_model`, e.g. a `use_episodic_memory=false` run).
@@ -100,11 +105,8 @@ class VpwemConfig(PreTrainedConfig):
     # however small it starts next to the memory's shared constant part.
     memory_norm: str = "none"
 
-    # --- Denoiser (Chi-style causal transformer decoder) ------------------------------------------
-    denoiser_layers: int = 8
-    denoiser_heads: int = 4
-    denoiser_dropout: float = 0.1
-    denoiser_attn_dropout: float = 0.3
+    # --- Denoiser input ---------------------------------------------------------------------------
+    denoiser_dropout: float = 0.1  # dropout of the denoiser's input token embeddings (any denoiser)
 
     # --- Past-token prediction (DP-PTP, Torne et al.) ----------------------------------------------
     # Every predicted sequence starts with the L-1 past actions a_{t-L+1}..a_{t-1}, and they are in the loss
@@ -181,10 +183,7 @@ class VpwemConfig(PreTrainedConfig):
         _require(0.0 <= self.memory_dropout < 1.0, f"`memory_dropout` must be in [0, 1), got {self.memory_dropout}.")
         _require(self.compressor_lr_scale > 0, f"`compressor_lr_scale` must be > 0, got {self.compressor_lr_scale}.")
         _require(0.0 <= self.ema_decay < 1.0, f"`ema_decay` must be in [0, 1), got {self.ema_decay}.")
-        for name, heads in (("compressor_heads", self.compressor_heads), ("denoiser_heads", self.denoiser_heads)):
-            _require(
-                self.dim_model % heads == 0, f"`dim_model` ({self.dim_model}) must be divisible by `{name}` ({heads})."
-            )
+        _require_divides("compressor_heads", self.compressor_heads, self.dim_model)
         _require(
             self.vision_backbone.startswith("resnet"),
             f"`vision_backbone` must be a torchvision ResNet, got {self.vision_backbone!r}.",
@@ -289,6 +288,25 @@ class VpwemConfig(PreTrainedConfig):
                 self.crop_shape = (int(height * self.crop_ratio), int(width * self.crop_ratio))
             if self.crop_shape is not None and (self.crop_shape[0] > height or self.crop_shape[1] > width):
                 raise ValueError(f"`crop_shape` {self.crop_shape} does not fit the {height}x{width} images.")
+
+
+@PreTrainedConfig.register_subclass("vpwem")
+@dataclass
+class VpwemConfig(MemoryPolicyConfig):
+    """DP-VPWEM: the shared memory-policy fields plus Chi's causal transformer decoder as the denoiser."""
+
+    denoiser_layers: int = 8
+    denoiser_heads: int = 4
+    denoiser_attn_dropout: float = 0.3
+
+    def __post_init__(self):
+        super().__post_init__()
+        _require(self.denoiser_layers >= 1, f"`denoiser_layers` must be >= 1, got {self.denoiser_layers}.")
+        _require_divides("denoiser_heads", self.denoiser_heads, self.dim_model)
+
+
+def _require_divides(name: str, heads: int, dim_model: int) -> None:
+    _require(dim_model % heads == 0, f"`dim_model` ({dim_model}) must be divisible by `{name}` ({heads}).")
 
 
 def _require(condition: bool, message: str) -> None:

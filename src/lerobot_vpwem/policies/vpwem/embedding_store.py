@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from lerobot.utils.import_utils import get_safe_default_video_backend
 import torch
 from torch import Tensor
 from tqdm import tqdm
@@ -85,6 +86,7 @@ class EpisodeFrameReader:
         self.dataset, self.meta, self.keys = dataset, dataset.meta, keys
         low_dim = [key for key in keys if key not in self.meta.video_keys]
         self.columns = global_index_columns(dataset, [*low_dim, "timestamp"], n_frames)  # key -> (N, ...)
+        self.video_backend = get_safe_default_video_backend()  # LeRobotDataset's default, chosen once
 
     def chunk(self, episode: int, first: int, last: int) -> dict[str, Tensor]:
         """Frames [first, last) (global indices) of ``episode``: key -> (n, ...)."""
@@ -97,7 +99,7 @@ class EpisodeFrameReader:
                 start = ep[f"videos/{key}/from_timestamp"]
                 timestamps = [start + float(ts) for ts in self.columns["timestamp"][first:last]]
                 path = Path(self.meta.root) / self.meta.get_video_file_path(episode, key)
-                out[key] = decode_video_frames(path, timestamps, self.dataset.tolerance_s)  # default backend, as LeRobotDataset
+                out[key] = decode_video_frames(path, timestamps, self.dataset.tolerance_s, backend=self.video_backend)
         return out
 
 

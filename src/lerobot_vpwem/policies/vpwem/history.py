@@ -38,12 +38,12 @@ def strided_memory_frames(current: Tensor, n_slots: int, n_obs_steps: int, ratio
     return MemoryFrames(positions=slot.expand_as(timesteps), timesteps=timesteps.clamp(min=0), valid=valid)
 
 
-def select_memory_frames(
+def dense_memory_frames(
     current: Tensor,
-    history_len: int,
+    n_slots: int,
     n_obs_steps: int,
     ratio: int,
-    n_slots: int,
+    history_len: int,
     choice: str,
     generator: torch.Generator | None = None,
 ) -> MemoryFrames:

@@ -19,7 +19,6 @@ import torch.nn.functional as F  # noqa: N812
 from diffusers.schedulers.scheduling_ddim import DDIMScheduler
 from diffusers.schedulers.scheduling_ddpm import DDPMScheduler
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.utils.constants import ACTION
 from torch import Tensor, nn
 from torch.profiler import record_function  # labels for benchmarks/profile_step.py; no cost when not profiling
 
@@ -35,13 +34,13 @@ from lerobot_vpwem.policies.vpwem.embedding_store import (
     load_or_build_store,
     store_key,
 )
-from lerobot_vpwem.policies.vpwem.history import MemoryFrames, select_memory_frames, strided_memory_frames
+from lerobot_vpwem.policies.vpwem.history import MemoryFrames, dense_memory_frames, strided_memory_frames
 from lerobot_vpwem.policies.vpwem.two_stage import load_frozen_encoder, load_stage1_normalizer
-from lerobot_vpwem.policies.vpwem.validation import (
+from lerobot_vpwem.policies.vpwem.batch import (
+    TrainingBatch,
     check_dataset_meta,
-    check_frame_batch,
-    check_training_batch,
-    history_padding,
+    prepare_frame_batch,
+    prepare_training_batch,
 )
 
 
@@ -52,8 +51,8 @@ class VpwemModel(nn.Module):
         super().__init__()
         self.encoder = ObservationEncoder(config)
         self.encoder_frozen = config.frozen_encoder_path is not None
-        if self.encoder_frozen:
-            self.encoder.requires_grad_(False)
+        if self.encoder_frozen:  # eval from the start: the embedding store may be built before any .train()
+            self.encoder.requires_grad_(False).eval()
         self.compressor = (
             ContextualMemoryCompressor(
                 dim=config.dim_model,
@@ -114,7 +113,7 @@ class InferenceMemory:
 
     step: Tensor  # (B,) episode frame index of the newest observed frame
     window: Tensor  # (B, L, D) working memory, oldest first
-    compressor: CompressorState | None
+    compressor_state: CompressorState | None  # caches and episodic memory; None without episodic memory
 
 
 def make_noise_scheduler(config: VpwemConfig) -> DDPMScheduler | DDIMScheduler:
@@ -144,8 +143,10 @@ class VpwemPolicy(PreTrainedPolicy):
         self._dataset_meta = dataset_meta
         self._store: EmbeddingStore | None = None
         self._store_checked = False
-        if dataset_meta is not None:  # training: a stage-1 encoder and the dataset's frame rate
+        self._scanned = False  # the first training batch is scanned for NaN / Inf
+        if dataset_meta is not None:  # training: a stage-1 encoder, the dataset's frame rate and longest episode
             config.dataset_fps = dataset_meta.fps
+            config.longest_training_episode = EpisodeBounds.from_meta(dataset_meta).longest_episode
             if config.frozen_encoder_path is not None and config.pretrained_path is None:
                 load_frozen_encoder(self.model.encoder, config.frozen_encoder_path)
             _warn_if_history_is_cut(config, dataset_meta)
@@ -170,6 +171,35 @@ class VpwemPolicy(PreTrainedPolicy):
             groups.append({"params": [p for p in trainable if id(p) in compressor_ids], "lr": lr})
         return groups
 
+    # --- hub ------------------------------------------------------------------------------------------
+    def inference_state_dict(self) -> dict[str, Tensor]:
+        """What inference needs: the EMA weights under the online weights' names (``model.*``), without the
+        online copy that only training uses (an upload is then half a local checkpoint)."""
+        weights = {f"model.{name}": value for name, value in self.inference_model.state_dict().items()}
+        if self.ema is not None:
+            weights["ema.num_updates"] = self.ema.num_updates
+        return weights
+
+    def push_model_to_hub(self, cfg, peft_model=None, state_dict=None, dataset_meta=None):
+        """LeRobot's upload (config, weights, train config, model card) with the inference weights only; local
+        checkpoints keep both copies for ``--resume``."""
+        if peft_model is None and state_dict is None:
+            state_dict = self.inference_state_dict()
+        return super().push_model_to_hub(cfg, peft_model=peft_model, state_dict=state_dict, dataset_meta=dataset_meta)
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """Also loads an upload of :meth:`inference_state_dict`, whose ``model.*`` weights are the EMA ones."""
+        if self.ema is not None and not any(key.startswith("ema.model.") for key in state_dict):
+            ema = {f"ema.{key}": value for key, value in state_dict.items() if key.startswith("model.")}
+            state_dict = {**state_dict, **ema}
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
+
+    def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
+        """LeRobot's card plus the memory hyperparameters a user needs to deploy the policy right."""
+        card = super().generate_model_card(dataset_repo_id, model_type, license, tags, cfg=cfg, dataset_meta=dataset_meta)
+        card.text += "\n" + memory_card_section(self.config)
+        return card
+
     def update(self) -> None:
         """Called by lerobot-train after every optimiser step."""
         if self.ema is not None:
@@ -177,16 +207,32 @@ class VpwemPolicy(PreTrainedPolicy):
 
     def reset(self) -> None:
         self._memory: InferenceMemory | None = None
+        self._warned_long_episode = False
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
         self._executed: Tensor | None = None  # (B, L-1, A) last actions returned, oldest first (PTP scoring)
+
+    @property
+    def memory_state(self) -> InferenceMemory | None:
+        """What the policy remembers about the running episodes (None before the first observed frame)."""
+        return self._memory
 
     @property
     def episodic_memory(self) -> Tensor | None:
         """(B, M, D) episodic memory of the running episodes after the latest observed frame, as the denoiser
         reads it; None before the first frame or without episodic memory. For probes (``benchmarks/``)."""
-        if self._memory is None or self._memory.compressor is None:
+        if self._memory is None or self._memory.compressor_state is None:
             return None
-        return self.inference_model.normalize_memory(self._memory.compressor.memory)
+        return self.inference_model.normalize_memory(self._memory.compressor_state.memory)
+
+    @property
+    def executed_actions(self) -> Tensor | None:
+        """(B, L-1, A) the last actions select_action returned, oldest first (PTP scores samples against them)."""
+        return self._executed
+
+    @property
+    def queued_actions(self) -> int:
+        """Actions of the current chunk that select_action has not returned yet."""
+        return len(self._action_queue)
 
     @property
     def inference_model(self) -> VpwemModel:
@@ -195,11 +241,13 @@ class VpwemPolicy(PreTrainedPolicy):
 
     # --- training -------------------------------------------------------------------------------------
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
-        batch = check_training_batch(batch, self.config, self.model.encoder.input_keys)
-        working, episodic, info = self.encode_history(batch)
+        # NaN / Inf are scanned for on the first batch only: a full scan of every history costs a pass over it.
+        data = prepare_training_batch(batch, self.config, self.model.encoder.input_keys, check_finite=not self._scanned)
+        self._scanned = True
+        working, episodic, info = self._encode_history(data)
         episodic = self._drop_memory(self.model.normalize_memory(episodic))
-        loss = self._diffusion_loss(batch, working, episodic)  # (B, T_a, A)
-        weight = self._loss_weight(batch, loss)
+        loss = self._diffusion_loss(data.action, working, episodic)  # (B, T_a, A)
+        weight = self._loss_weight(data, loss)
         per_sample = (loss * weight).sum(dim=(1, 2)) / weight.sum(dim=(1, 2)).clamp(min=1)
         info["loss"] = per_sample.mean().item()
         if reduction == "none":
@@ -207,12 +255,16 @@ class VpwemPolicy(PreTrainedPolicy):
         return (loss * weight).sum() / weight.sum().clamp(min=1), info
 
     def encode_history(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None, dict]:
-        """Working memory (B, L, D) and episodic memory (B, M, D) (None when off) of a training batch."""
+        """Working memory (B, L, D) and episodic memory (B, M, D) (None when off) of a LeRobot training batch."""
+        data = prepare_training_batch(batch, self.config, self.model.encoder.input_keys, check_finite=True)
+        return self._encode_history(data)
+
+    def _encode_history(self, data: TrainingBatch) -> tuple[Tensor, Tensor | None, dict]:
         if self.config.uses_embedding_store:
-            return self._history_from_store(batch)
+            return self._history_from_store(data)
         config, encoder = self.config, self.model.encoder
-        history = {key: batch[key] for key in encoder.input_keys}  # key -> (B, T, ...)
-        batch_size, history_len = batch[encoder.input_keys[0]].shape[:2]
+        history = data.observations  # key -> (B, T, ...)
+        batch_size = data.action.shape[0]
         n_obs = config.n_obs_steps
         with record_function("vpwem.encode_window"):
             working = encoder(_flatten_time({key: value[:, -n_obs:] for key, value in history.items()}))
@@ -220,9 +272,7 @@ class VpwemPolicy(PreTrainedPolicy):
         if self.model.compressor is None:
             return working, None, {}
 
-        is_pad = history_padding(batch)  # (B, T)
-        current = self._current_frame_index(batch, is_pad)
-        frames = self._memory_schedule(current, config.delta_window_history)
+        frames = self._memory_schedule(data.frame_index, config.delta_window_history)
         # cached frames are detached anyway: no graph through the encoder
         with torch.no_grad(), record_function("vpwem.encode_memory_frames"):
             memory_frames = self._encode_memory_frames(history, frames.positions, frames.valid)
@@ -236,8 +286,8 @@ class VpwemPolicy(PreTrainedPolicy):
         n_slots = config.memory_slots(history_frames)
         if config.history_sampling == "strided":
             return strided_memory_frames(current, n_slots, config.n_obs_steps, config.subsample_ratio)
-        return select_memory_frames(
-            current, history_frames, config.n_obs_steps, config.subsample_ratio, n_slots, config.memory_frame_choice
+        return dense_memory_frames(
+            current, n_slots, config.n_obs_steps, config.subsample_ratio, history_frames, config.memory_frame_choice
         )
 
     # --- two-stage training: histories from the embedding store ----------------------------------------
@@ -274,11 +324,11 @@ class VpwemPolicy(PreTrainedPolicy):
         root = Path(config.embedding_store_dir) if config.embedding_store_dir else default_store_dir()
         return load_or_build_store(dataset, encode, normalize, keys, config.dim_model, key, root)
 
-    def _history_from_store(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None, dict]:
+    def _history_from_store(self, data: TrainingBatch) -> tuple[Tensor, Tensor | None, dict]:
         """Working and episodic memory gathered from the store: no frame is decoded or encoded here."""
         config, store = self.config, self.embedding_store()
-        index = batch["index"].long()  # (B,) global frame index of each sample's current frame
-        self._check_store_against_batch(store, batch, index)
+        index = data.index  # (B,) global frame index of each sample's current frame
+        self._check_store_against_batch(store, data.observations, index)
         rows, _ = store.bounds.query(index.cpu(), torch.arange(1 - config.n_obs_steps, 1))
         working = store.gather(rows.to(index.device))  # (B, L, D), first-frame padding at episode starts
         if self.model.compressor is None:
@@ -291,15 +341,15 @@ class VpwemPolicy(PreTrainedPolicy):
         episodic = self.model.compressor(memory_frames, frames.timesteps, frames.valid)
         return working, episodic, {"memory_frames": frames.valid.sum(1).float().mean().item()}
 
-    def _check_store_against_batch(self, store: EmbeddingStore, batch: dict[str, Tensor], index: Tensor) -> None:
+    def _check_store_against_batch(self, store: EmbeddingStore, frames: dict[str, Tensor], index: Tensor) -> None:
         """Once per run: the store must give the encoder's embedding of the batch's current frames (catches a
         store built under another normalisation than this run's preprocessor)."""
         keys = self.model.encoder.input_keys
-        if self._store_checked or not all(key in batch for key in keys):
+        if self._store_checked or not all(key in frames for key in keys):
             return
         self._store_checked = True
         with torch.no_grad():
-            fresh = self.model.encoder({key: batch[key] for key in keys})  # (B, D)
+            fresh = self.model.encoder({key: frames[key] for key in keys})  # (B, D)
         stored = store.gather(index)
         error = float((fresh - stored).abs().max())
         if error > 1e-3 * max(1.0, float(stored.abs().max())):
@@ -308,31 +358,6 @@ class VpwemPolicy(PreTrainedPolicy):
                 f"difference {error:.3g}): the run's observation normalisation differs from the stage-1 one the store "
                 "was built with. Train stage 2 on the dataset stage 1 used, with its preprocessing flags."
             )
-
-    def _current_frame_index(self, batch: dict[str, Tensor], is_pad: Tensor) -> Tensor:
-        """(B,) episode frame index of each sample's current frame.
-
-        From ``timestamp * fps`` when the fps is known (lerobot-train passes ``dataset_meta``); else, for
-        dense histories, from the number of padded slots, which only works while the history reaches the
-        episode start. Either way it is checked against the padding flags.
-        """
-        offsets = torch.tensor(self.config.observation_delta_indices, device=is_pad.device)
-        if "timestamp" in batch and self.config.dataset_fps:
-            current = torch.round(batch["timestamp"].float() * self.config.dataset_fps).long()
-        elif self.config.history_sampling == "dense" and not bool((~is_pad[:, 0]).any()):
-            current = -offsets[0] - is_pad.sum(dim=1)
-        else:
-            raise ValueError(
-                "Cannot tell where the samples sit in their episodes. Build the policy with `dataset_meta` "
-                "(lerobot-train does) and keep `timestamp` in the batch, or use history_sampling='dense' with "
-                "`max_history_frames` above the longest episode."
-            )
-        if not torch.equal(current[:, None] + offsets[None, :] < 0, is_pad):
-            raise ValueError(
-                "The samples' `*_is_pad` flags disagree with their frame index (`timestamp * fps`); the dataset's "
-                "timestamps must equal frame_index / fps."
-            )
-        return current
 
     def _encode_memory_frames(self, history: dict[str, Tensor], positions: Tensor, valid: Tensor) -> Tensor:
         """Encode only the frames that are pushed. Returns (B, K, D), zeros in invalid slots."""
@@ -350,8 +375,8 @@ class VpwemPolicy(PreTrainedPolicy):
         keep = torch.rand(episodic.shape[0], device=episodic.device) >= self.config.memory_dropout
         return episodic * keep[:, None, None].to(episodic.dtype)
 
-    def _diffusion_loss(self, batch: dict[str, Tensor], working: Tensor, episodic: Tensor | None) -> Tensor:
-        actions = batch[ACTION]  # (B, T_a, A)
+    def _diffusion_loss(self, actions: Tensor, working: Tensor, episodic: Tensor | None) -> Tensor:
+        """Per-element loss (B, T_a, A) of denoising ``actions`` (B, T_a, A) at random diffusion steps."""
         noise = torch.randn_like(actions)
         steps = torch.randint(0, self.config.num_train_timesteps, (actions.shape[0],), device=actions.device)
         noisy = self.noise_scheduler.add_noise(actions, noise, steps)
@@ -361,10 +386,10 @@ class VpwemPolicy(PreTrainedPolicy):
         target = noise if self.config.prediction_type == "epsilon" else actions
         return F.mse_loss(prediction, target, reduction="none")
 
-    def _loss_weight(self, batch: dict[str, Tensor], loss: Tensor) -> Tensor:
+    def _loss_weight(self, data: TrainingBatch, loss: Tensor) -> Tensor:
         """(B, T_a, A): 0 for padded action tokens (past the episode end, or before its start), if masked."""
-        if self.config.do_mask_loss_for_padding and "action_is_pad" in batch:
-            return (~batch["action_is_pad"]).unsqueeze(-1).expand_as(loss).to(loss.dtype)
+        if self.config.do_mask_loss_for_padding and data.action_is_pad is not None:
+            return (~data.action_is_pad).unsqueeze(-1).expand_as(loss).to(loss.dtype)
         return torch.ones_like(loss)
 
     # --- inference ------------------------------------------------------------------------------------
@@ -373,7 +398,7 @@ class VpwemPolicy(PreTrainedPolicy):
         """One action per env row (B, A). Every call observes one new frame; a chunk is denoised when the
         queue of executed actions runs dry."""
         if self._action_queue:
-            self._observe(batch)
+            self.observe(batch)
         else:
             chunk = self.predict_action_chunk(batch)  # (B, n_action_steps, A)
             self._action_queue.extend(chunk.transpose(0, 1))
@@ -393,26 +418,32 @@ class VpwemPolicy(PreTrainedPolicy):
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """The three steps of a decision: encode the new frame and update the caches, compress, denoise.
         Returns the next ``n_action_steps`` actions (B, n_action_steps, A)."""
-        self._observe(batch)
+        self.observe(batch)
         n_samples = self.config.ptp_num_samples
         actions = self._denoise(n_samples)  # (B * n, T_a, A)
         if n_samples > 1:
-            actions = self._select_by_past_actions(actions.unflatten(0, (-1, n_samples)))
+            actions = select_by_past_actions(
+                actions.unflatten(0, (-1, n_samples)), self._executed, self._memory.step, self.config.n_obs_steps - 1
+            )
         first = self.config.n_obs_steps - 1
         return actions[:, first : first + self.config.n_action_steps]
 
-    def _observe(self, batch: dict[str, Tensor]) -> None:
+    @torch.no_grad()
+    def observe(self, batch: dict[str, Tensor]) -> None:
+        """Advance the memory by one observed frame per row without predicting: encode it, slide the working
+        window and push the frame leaving it when its segment is due. select_action and predict_action_chunk
+        call it once per call."""
         model = self.inference_model
-        frame = check_frame_batch(batch, self.config, model.encoder.input_keys)
+        frame = prepare_frame_batch(batch, self.config, model.encoder.input_keys)
         embedding = model.encoder(frame)  # (B, D)
         batch_size, n_obs = embedding.shape[0], self.config.n_obs_steps
         memory = self._memory
         if memory is None:  # first frame of the episodes: pad the window with it, as training pads
-            compressor = model.compressor.empty_state(batch_size) if model.compressor is not None else None
+            state = model.compressor.empty_state(batch_size) if model.compressor is not None else None
             self._memory = InferenceMemory(
                 step=torch.zeros(batch_size, dtype=torch.long, device=embedding.device),
                 window=embedding[:, None].expand(-1, n_obs, -1).clone(),
-                compressor=compressor,
+                compressor_state=state,
             )
             return
         if memory.window.shape[0] != batch_size:
@@ -422,28 +453,26 @@ class VpwemPolicy(PreTrainedPolicy):
             )
         leaving = memory.window[:, 0]  # frame (step - L); a first-frame copy while that is < 0
         step = memory.step + 1
+        self._warn_once_past_the_longest_training_episode(int(step.max()))
         out_frame = step - n_obs  # episode index of the frame leaving the window now
-        compressor = memory.compressor
-        if compressor is not None:
+        state = memory.compressor_state
+        if state is not None:
             push = (out_frame >= 0) & (out_frame % self.config.subsample_ratio == 0)
             if bool(push.any()):
-                compressor = model.compressor.push(compressor, leaving, out_frame, push)
+                state = model.compressor.push(state, leaving, out_frame, push)
         window = torch.cat([memory.window[:, 1:], embedding[:, None]], dim=1)
-        self._memory = InferenceMemory(step=step, window=window, compressor=compressor)
+        self._memory = InferenceMemory(step=step, window=window, compressor_state=state)
 
-    def _select_by_past_actions(self, samples: Tensor) -> Tensor:
-        """samples (B, n, T_a, A) -> (B, T_a, A): per row, the sample whose predicted past actions are closest
-        (MSE over the past steps that exist) to the actions select_action returned. Rows with no executed
-        action yet keep sample 0."""
-        n_past = self.config.n_obs_steps - 1
-        executed = self._executed
-        if executed is None or executed.shape[0] != samples.shape[0]:
-            return samples[:, 0]
-        past_step = self._memory.step[:, None] - n_past + torch.arange(n_past, device=samples.device)  # (B, L-1)
-        valid = (past_step >= 0).to(samples.dtype)[:, None, :, None]  # (B, 1, L-1, 1)
-        error = ((samples[:, :, :n_past] - executed[:, None]) ** 2 * valid).sum(dim=(2, 3))  # (B, n)
-        best = error.argmin(dim=1)  # ties (no valid past) pick sample 0
-        return samples[torch.arange(samples.shape[0], device=samples.device), best]
+    def _warn_once_past_the_longest_training_episode(self, step: int) -> None:
+        longest = self.config.longest_training_episode
+        if longest is None or step < longest or self._warned_long_episode:
+            return
+        self._warned_long_episode = True
+        logging.warning(
+            "VPWEM has observed %d frames since reset(), more than the longest training episode (%d frames): its "
+            "episode time stamps are now beyond anything seen in training. Call policy.reset() at every episode "
+            "boundary (lerobot-eval and lerobot-rollout's episode recording do).", step + 1, longest,
+        )
 
     def _denoise(self, n_samples: int = 1) -> Tensor:
         """Reverse diffusion for every row of the current memory, ``n_samples`` chunks per row (row-major)."""
@@ -461,6 +490,43 @@ class VpwemPolicy(PreTrainedPolicy):
             prediction = model.denoiser(sample, steps, condition)
             sample = self.noise_scheduler.step(prediction, step, sample).prev_sample
         return sample
+
+
+def memory_card_section(config: VpwemConfig) -> str:
+    """Markdown for the model card: the memory's structure and the time base it was trained on."""
+    c = config
+    history = "whole episodes" if c.max_history_frames is None else f"{c.max_history_frames} frames"
+    rows = [
+        ("working memory L (`n_obs_steps`)", c.n_obs_steps),
+        ("episodic memory", f"M = {c.n_memory_tokens} tokens, N = {c.compressor_layers} blocks, S = {c.cache_size} cache slots"
+         if c.use_episodic_memory else "off (memory-less baseline)"),
+        ("subsample ratio r (one memory frame per r frames)", c.subsample_ratio),
+        ("summary cache", c.summary_cache_mode),
+        ("training history", history),
+        ("training dataset fps", c.dataset_fps),
+        ("longest training episode (frames)", c.longest_training_episode),
+        ("actions per decision", f"{c.n_action_steps} of a {c.chunk_size}-step chunk"),
+        ("diffusion", f"{c.noise_scheduler_type}, {c.num_train_timesteps} train / {c.num_inference_steps or c.num_train_timesteps} inference steps"),
+    ]
+    table = "\n".join(f"| {name} | {value} |" for name, value in rows)
+    return (
+        "## Memory (VPWEM)\n\nThis policy keeps a memory of the episode: call `policy.reset()` at every episode start "
+        "and run it at the training dataset's frame rate (the push schedule counts frames).\n\n"
+        f"| setting | value |\n|---|---|\n{table}\n"
+    )
+
+
+def select_by_past_actions(samples: Tensor, executed: Tensor | None, step: Tensor, n_past: int) -> Tensor:
+    """PTP's test-time selection. samples (B, n, T_a, A) -> (B, T_a, A): per row, the sample whose predicted
+    past actions are closest (MSE over the past steps that exist, ``step`` (B,) being the current episode frame)
+    to ``executed`` (B, n_past, A), the actions actually returned. Without executed actions: sample 0."""
+    if executed is None or executed.shape[0] != samples.shape[0]:
+        return samples[:, 0]
+    past_step = step[:, None] - n_past + torch.arange(n_past, device=samples.device)  # (B, L-1)
+    valid = (past_step >= 0).to(samples.dtype)[:, None, :, None]  # (B, 1, L-1, 1)
+    error = ((samples[:, :, :n_past] - executed[:, None]) ** 2 * valid).sum(dim=(2, 3))  # (B, n)
+    best = error.argmin(dim=1)  # ties (no valid past) pick sample 0
+    return samples[torch.arange(samples.shape[0], device=samples.device), best]
 
 
 def _warn_if_history_is_cut(config: VpwemConfig, dataset_meta) -> None:

@@ -1,8 +1,8 @@
 """Train with ``lerobot-train`` and evaluate with ``lerobot-eval`` as subprocesses, and summarise results.
 
-The main demo (``examples/memory_demo.py``) and the benchmarks (``benchmarks/``) are all built from these
-three calls, so every number they report went through LeRobot's own entry points, exactly as a user runs
-them. Each call logs to a file and fails with the log's tail when the command fails.
+The main demo and every benchmark are built from these calls, so every number they report went through
+LeRobot's own entry points, exactly as a user runs them. Each call logs to a file, shows the command's own
+progress (training steps, eval batches) on one line, and fails with the log's tail when the command fails.
 """
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import re
 import shutil
 import statistics
 import subprocess
@@ -17,33 +18,36 @@ import sys
 import time
 from pathlib import Path
 
+from tqdm import tqdm
+
 BIN = Path(sys.executable).parent
 EVAL_SEED = 10_000  # evaluation env seeds start here; demos use seeds from 0, so they never overlap
-# A CPU-sized VPWEM for CueRecall (main demo, CueRecall baselines benchmark): the paper's structure (L=2, M=2,
-# N=2, S=8, DDPM, EMA) at width 64 and denoiser depth 2, 20 diffusion steps; callers add the history flags.
-CUE_RECALL_CPU_FLAGS = (
-    "--policy.dim_model=64",
-    "--policy.denoiser_layers=2",
-    "--policy.compressor_heads=4",
-    "--policy.num_train_timesteps=20",
-    "--policy.n_action_steps=4",
-    "--policy.memory_dropout=0.1",
-    "--policy.optimizer_lr=1e-3",
-    "--policy.scheduler_warmup_steps=20",
-    "--policy.ema_decay=0.99",
-)
+# The counter of a tqdm bar in the command's output ("Training:  40%|####  | 600/1500 [...").
+_PROGRESS = re.compile(rb"\| *(\d+)/(\d+) \[")
 
 
-def run_logged(command: list[str], log: Path) -> float:
-    """Run ``command`` with its output in ``log``; returns the wall-clock seconds."""
+def run_logged(command: list[str], log: Path, label: str | None = None) -> float:
+    """Run ``command`` with its output in ``log``; returns the wall-clock seconds. With ``label``, a progress
+    line follows the last tqdm counter the command prints (its steps or eval batches)."""
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
     log.parent.mkdir(parents=True, exist_ok=True)
     start = time.time()
-    with log.open("w") as handle:
-        result = subprocess.run(command, stdout=handle, stderr=subprocess.STDOUT, env=env)
-    if result.returncode != 0:
-        tail = "\n".join(log.read_text().splitlines()[-30:])
-        raise SystemExit(f"command failed ({result.returncode}): {' '.join(command)}\n{tail}\n(full log: {log})")
+    bar = tqdm(desc=label, disable=label is None, leave=False, dynamic_ncols=True)
+    with (
+        log.open("wb") as handle,
+        subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env) as process,
+    ):
+        while chunk := process.stdout.read1(65536):
+            handle.write(chunk)
+            if counters := _PROGRESS.findall(chunk):
+                done, total = (int(v) for v in counters[-1])
+                bar.total = total
+                bar.n = done
+                bar.refresh()
+    bar.close()
+    if process.returncode != 0:
+        tail = "\n".join(log.read_text(errors="replace").splitlines()[-30:])
+        raise SystemExit(f"command failed ({process.returncode}): {' '.join(command)}\n{tail}\n(full log: {log})")
     return time.time() - start
 
 
@@ -57,6 +61,8 @@ def lerobot_train(
     policy_type: str = "vpwem",
     entry_point: str = "lerobot-train",
     log_freq: int = 100,
+    device: str = "cpu",
+    label: str | None = None,
 ) -> tuple[Path, float]:
     """Train one policy on a local dataset with ``entry_point`` (``lerobot-train`` or ``lerobot-vpwem-train``,
     which takes the same flags). Returns (final pretrained_model dir, seconds); the log is ``out``.log."""
@@ -74,17 +80,24 @@ def lerobot_train(
             f"--log_freq={log_freq}",
             "--num_workers=1",  # one loader beside the trainer: more only fight it for 2 cores
             f"--seed={seed}",
-            "--policy.device=cpu",
+            f"--policy.device={device}",
             "--policy.push_to_hub=false",
             *policy_flags,
         ],
         out.with_suffix(".log"),
+        label,
     )
     return out / "checkpoints" / "last" / "pretrained_model", seconds
 
 
 def lerobot_eval(
-    checkpoint: Path, out: Path, env_flags: list[str], n_episodes: int, batch_size: int = 10
+    checkpoint: Path,
+    out: Path,
+    env_flags: list[str],
+    n_episodes: int,
+    batch_size: int = 10,
+    device: str = "cpu",
+    label: str | None = None,
 ) -> dict:
     """Evaluate a checkpoint on fresh env seeds. Returns success rate, per-episode successes and seconds."""
     shutil.rmtree(out, ignore_errors=True)
@@ -95,11 +108,12 @@ def lerobot_eval(
             *env_flags,
             f"--eval.n_episodes={n_episodes}",
             f"--eval.batch_size={min(batch_size, n_episodes)}",
-            "--policy.device=cpu",
+            f"--policy.device={device}",
             f"--seed={EVAL_SEED}",
             f"--output_dir={out}",
         ],
         out.with_suffix(".log"),
+        label,
     )
     info = json.loads((out / "eval_info.json").read_text())
     successes = [bool(s) for task in info["per_task"] for s in task["metrics"]["successes"]]
