@@ -2,7 +2,6 @@
 ``smoke`` budget (real collection, lerobot-train and lerobot-eval; the numbers are meaningless)."""
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -73,7 +72,7 @@ def test_cue_recall_baselines_task_puts_the_cue_out_of_every_window():
 def _benchmark(script: str, out: Path, *args: str) -> dict:
     result = subprocess.run(
         [sys.executable, str(REPO / "benchmarks" / script), "--budget", "smoke", "--out", str(out), *args],
-        capture_output=True, text=True, timeout=900, env={**os.environ, "HF_HUB_OFFLINE": "1"},
+        capture_output=True, text=True, timeout=900,
     )
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-5000:]
     for name in ("results.md", "summary.json", "success.png", "results.json"):

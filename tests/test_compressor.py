@@ -52,7 +52,7 @@ def test_empty_state_is_finite_and_masked():
     assert torch.isfinite(state.memory).all()
     # An empty cache must not depend on what sits in its (invalid) slots.
     garbage = state.obs_cache + 100.0
-    _, memory = compressor._compress(garbage, state.obs_valid, state.summaries, state.summary_valid)
+    _, memory = compressor.compress(garbage, state.obs_valid, state.summaries, state.summary_valid)
     torch.testing.assert_close(memory, state.memory)
 
 

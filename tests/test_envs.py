@@ -1,25 +1,24 @@
 """Tests for the bundled memory tasks: spaces, determinism, no cue leak, experts, datasets, LeRobot wiring."""
 
 import os
+import subprocess
+import sys
 
-os.environ["HF_HUB_OFFLINE"] = "1"
-os.environ.setdefault("MUJOCO_GL", "egl")
+import numpy as np
+import pytest
+import torch
+from helpers import check_vector_env_rollout, rollout
 
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-import torch  # noqa: E402
-
-from lerobot_vpwem.envs import CueRecallEnv, ReacherMemoryEnv  # noqa: E402
-from lerobot_vpwem.envs.collect import collect_dataset, main  # noqa: E402
-from lerobot_vpwem.envs.cue_recall import CueRecall, cue_recall_expert  # noqa: E402
-from lerobot_vpwem.envs.experts import DEFAULT_NOISE, NoisyExpert  # noqa: E402
-from lerobot_vpwem.envs.reacher_expert import joint_pd, reacher_memory_expert, two_link_ik  # noqa: E402
-from lerobot_vpwem.envs.reacher_memory import ReacherMemory  # noqa: E402
-
-from helpers import check_vector_env_rollout, rollout  # noqa: E402
+from lerobot_vpwem.envs import CueRecallEnv, ReacherMemoryEnv
+from lerobot_vpwem.envs.collect import collect_dataset, main
+from lerobot_vpwem.envs.cue_recall import CueRecall, cue_recall_expert
+from lerobot_vpwem.envs.experts import DEFAULT_NOISE, NoisyExpert
+from lerobot_vpwem.envs.reacher_expert import (
+    joint_pd,
+    reacher_memory_expert,
+    two_link_ik,
+)
+from lerobot_vpwem.envs.reacher_memory import ReacherMemory
 
 
 @pytest.fixture(scope="module")

@@ -5,37 +5,37 @@ Skipped as a whole only when ManiSkill / MIKASA are not installed or SAPIEN find
 ``scripts/install_mikasa.sh`` provides both. Dependency-free checks live in ``test_mikasa_config.py``.
 """
 
-import os
 
-os.environ["HF_HUB_OFFLINE"] = "1"
-
-import pytest  # noqa: E402
-from helpers import mikasa_skip_reason  # noqa: E402
+import pytest
+from helpers import mikasa_skip_reason
 
 _SKIP = mikasa_skip_reason()
 if _SKIP:
     pytest.skip(_SKIP, allow_module_level=True)
 
-import json  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-from pathlib import Path  # noqa: E402
+import json
+import subprocess
+import sys
+from pathlib import Path
 
-import gymnasium as gym  # noqa: E402
-import numpy as np  # noqa: E402
+import gymnasium as gym
+import numpy as np
+from helpers import check_vector_env_rollout, rollout
 
-from lerobot_vpwem.envs import MikasaEnv  # noqa: E402
-from lerobot_vpwem.envs.collect import collect_dataset  # noqa: E402
-from lerobot_vpwem.envs.experts import DEFAULT_NOISE, NoisyExpert  # noqa: E402
-from lerobot_vpwem.envs.mikasa import PROPRIO_NAMES, MikasaRememberColor, env_state_names  # noqa: E402
-from lerobot_vpwem.envs.mikasa_expert import (  # noqa: E402
+from lerobot_vpwem.envs import MikasaEnv
+from lerobot_vpwem.envs.collect import collect_dataset
+from lerobot_vpwem.envs.experts import DEFAULT_NOISE, NoisyExpert
+from lerobot_vpwem.envs.mikasa import (
+    PROPRIO_NAMES,
+    MikasaRememberColor,
+    env_state_names,
+)
+from lerobot_vpwem.envs.mikasa_expert import (
     approach_action,
     hold_action,
     mikasa_expert,
     wrong_cube_expert,
 )
-
-from helpers import check_vector_env_rollout, rollout  # noqa: E402
 
 HOLD = hold_action()
 
@@ -89,7 +89,7 @@ def test_reset_and_step_shapes(env):
 def test_phases_and_episode_end(env):
     observations, infos = rollout(env, mikasa_expert, seed=3)
     assert len(observations) == env.episode_length + 1
-    cue_end = int(env._ms.cue_steps_per_env[0])
+    cue_end = int(env.maniskill.cue_steps_per_env[0])
     start = env.manipulation_start
     assert 1 <= cue_end < start <= 10
     for t, obs in enumerate(observations):
@@ -110,7 +110,7 @@ def test_pixels_observation_hides_answer_after_cue():
         assert obs["pixels"].dtype == np.uint8 and obs["pixels"].shape == (32, 32, 3) and obs["pixels"].std() > 0
         assert env.observation_space.contains(obs)
         runs = [rollout(env, blind_random_policy(0), seed=0, options={"target": k})[0][:12] for k in range(2)]
-        cue_end = int(env._ms.cue_steps_per_env[0])
+        cue_end = int(env.maniskill.cue_steps_per_env[0])
         assert not np.array_equal(runs[0][0]["pixels"], runs[1][0]["pixels"])  # the cue is drawn
         for t in range(cue_end, 12):
             np.testing.assert_array_equal(runs[0][t]["pixels"], runs[1][t]["pixels"], err_msg=f"t={t}")
@@ -151,7 +151,7 @@ def test_post_cue_observations_do_not_depend_on_the_answer(env):
     for seed in range(5):
         runs = [rollout(env, blind_random_policy(seed), seed, options={"target": k})[0] for k in range(3)]
         assert env.target_index == 2
-        cue_end = int(env._ms.cue_steps_per_env[0])
+        cue_end = int(env.maniskill.cue_steps_per_env[0])
         for t in range(len(runs[0])):
             for run in runs[1:]:
                 for key in ("agent_pos", "environment_state"):
@@ -165,7 +165,7 @@ def test_post_cue_observations_do_not_depend_on_the_answer(env):
 def test_privileged_oracle_never_reaches_the_observation(env):
     obs, _ = env.reset(seed=0)
     assert set(obs) == {"agent_pos", "environment_state"}  # no oracle_info / goal_pose keys
-    assert env._ms.obs_mode == "none"  # MIKASA's state mode (which appends oracle_info) is not computed
+    assert env.maniskill.obs_mode == "none"  # MIKASA's state mode (which appends oracle_info) is not computed
 
 
 # --- success detection and the expert ------------------------------------------------------------------
@@ -264,10 +264,8 @@ def test_train_and_eval_through_the_cli(tmp_path):
     """Collect 5 episodes, train VPWEM for 4 steps with lerobot-train, evaluate 2 episodes with lerobot-eval."""
     dataset, _ = collect_dataset("mikasa", tmp_path / "data", 5, progress=False)
     bin_dir = Path(sys.executable).parent
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
-
     def run(command):
-        result = subprocess.run(command, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+        result = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, timeout=600)
         assert result.returncode == 0, f"{command}\n{result.stdout[-3000:]}\n{result.stderr[-5000:]}"
 
     run(

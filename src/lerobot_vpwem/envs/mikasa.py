@@ -255,6 +255,11 @@ class MikasaRememberColor(gym.Env):
 
     # --- privileged state (scripted expert and tests only; never part of the observation) -------------
     @property
+    def maniskill(self):
+        """The unwrapped MIKASA / ManiSkill env (its phase counters, poses and answer)."""
+        return self._ms
+
+    @property
     def target_index(self) -> int:
         return int(self._ms.true_color_indices[0])
 

@@ -134,7 +134,7 @@ class ContextualMemoryCompressor(nn.Module):
         obs_valid = torch.zeros(batch_size, self.cache_size, dtype=torch.bool, device=ref.device)
         summaries = ref.new_zeros(len(self.blocks), batch_size, self.cache_size, self.n_tokens, self.dim)
         summary_valid = obs_valid.clone()
-        _, memory = self._compress(obs_cache, obs_valid, summaries, summary_valid)
+        _, memory = self.compress(obs_cache, obs_valid, summaries, summary_valid)
         return CompressorState(obs_cache, obs_valid, summaries, summary_valid, memory)
 
     def stamp(self, frames: Tensor, timesteps: Tensor) -> Tensor:
@@ -150,7 +150,7 @@ class ContextualMemoryCompressor(nn.Module):
         """Push one frame per row. frames (B, D) working-memory embeddings leaving the window; timesteps (B,)
         their episode frame index; mask (B,) bool selects the rows that push."""
         obs_cache, obs_valid = fifo_append(state.obs_cache, state.obs_valid, self.stamp(frames, timesteps).detach(), mask)
-        cached, memory = self._compress(obs_cache, obs_valid, state.summaries, state.summary_valid)
+        cached, memory = self.compress(obs_cache, obs_valid, state.summaries, state.summary_valid)
         summaries, summary_valid = fifo_append(state.summaries, state.summary_valid, cached.detach(), mask, slot_dim=2)
         memory = torch.where(mask[:, None, None], memory, state.memory)
         return CompressorState(obs_cache, obs_valid, summaries, summary_valid, memory)
@@ -181,11 +181,11 @@ class ContextualMemoryCompressor(nn.Module):
                 state.obs_cache, state.obs_valid, self.stamp(frames[:, -1], timesteps[:, -1]).detach(), last
             )
             # Rows with no push at all have empty caches here, so this pass yields their empty-memory output too.
-            _, memory = self._compress(obs_cache, obs_valid, state.summaries, state.summary_valid, dropout=self.training)
+            _, memory = self.compress(obs_cache, obs_valid, state.summaries, state.summary_valid, dropout=self.training)
         return memory
 
     # --- one pass through the blocks ---------------------------------------------------------------------
-    def _compress(
+    def compress(
         self, obs_cache: Tensor, obs_valid: Tensor, summaries: Tensor, summary_valid: Tensor, dropout: bool = False
     ) -> tuple[Tensor, Tensor]:
         """One pass through the blocks (``dropout`` only in a training pass). Returns (entries to cache per
