@@ -12,13 +12,16 @@ to use its memory shows chance success and a cue shift near 0 (see ``docs/memory
     python benchmarks/seed_sweep.py --tasks cue_recall_delay100 --variants "DP-VPWEM memory batch-norm"
 
 Writes ``--out`` (default ``outputs/seed_sweep``): results.json (every run with its probe numbers), results.md,
-summary.json and success.png; reruns skip finished runs.
+summary.json and success.png (this invocation's selection), and hypotheses.md (every run in results.json, per
+hypothesis and per run); reruns skip finished runs, ``--report-only`` only rewrites hypotheses.md.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import argparse
+import json
 from dataclasses import replace
 
 import runner
@@ -27,7 +30,7 @@ from baselines_cue_recall import TASK
 from memory_probe import load_policy, probe
 from runner import Budget, Task, Variant
 
-from lerobot_cli import EVAL_SEED
+from lerobot_cli import EVAL_SEED, mean_std
 from presets import CUE_RECALL_CPU_FLAGS
 
 SEEDS = tuple(range(1, 11))
@@ -52,6 +55,10 @@ HYPOTHESES = [
     # The encoder frozen after a memory-off stage 1 of the same seed; stage 2 trains compressor + denoiser.
     Variant("DP-VPWEM two-stage", stage1_flags=MEMORY_OFF),
     Variant("DP-VPWEM compressor lr x10", ("--policy.compressor_lr_scale=10",)),
+    # Delay 100 pushes 20 frames before the go step: with S = 8 the cue frame has left the observation cache
+    # and survives only through the recurrent summary caches. A cache that holds every push tests whether
+    # that recurrence is what fails (not a fix: S must not have to grow with the delay).
+    Variant("DP-VPWEM memory batch-norm + cache 24", ("--policy.memory_norm=batch", "--policy.cache_size=24")),
 ]
 PROBE_EPISODES_PER_TARGET = 10
 
@@ -82,25 +89,46 @@ BENCHMARK = runner.Benchmark(
 
 
 def main() -> None:
-    args, _ = runner.main(BENCHMARK)
-    per_seed_table(args.out)
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--report-only", action="store_true", help="write hypotheses.md from results.json, train nothing")
+    pre.add_argument("--out", type=Path, default=Path(BENCHMARK.default_out))
+    known, _ = pre.parse_known_args()
+    if not known.report_only:
+        runner.main(BENCHMARK)
+    runs = json.loads((known.out / "results.json").read_text())["runs"]
+    text = hypothesis_table(runs) + "\n" + per_run_table(runs)
+    (known.out / "hypotheses.md").write_text(text)
+    print(text)
 
 
-def per_seed_table(out: Path) -> None:
-    """Append every run's success, probe accuracy and cue shift to results.md (the runner reports means)."""
-    import json
+def hypothesis_table(runs: list[dict]) -> str:
+    """One row per (task, hypothesis, steps) over every run in results.json: each seed's success and cue shift."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in sorted(runs, key=lambda r: (r["task"], r["steps"], r["seed"])):
+        groups.setdefault((r["task"], r["variant"], r["steps"]), []).append(r)
+    lines = ["| task | hypothesis | steps | seeds | success per seed | mean ± std | seeds >= 0.90 | seeds >= 0.80 | "
+             "cue shift before the go step, per seed |", "|---|---|---|---|---|---|---|---|---|"]
+    for (task, variant, steps), group in groups.items():
+        success = [r["success"] for r in group]
+        mean, std = mean_std(success)
+        shifts = ", ".join(f"{r['cue_shift']:.3f}" for r in group) if "cue_shift" in group[0] else "-"
+        lines.append(
+            f"| {task} | {variant} | {steps} | {','.join(str(r['seed']) for r in group)} | "
+            f"{', '.join(f'{v:.2f}' for v in success)} | {mean:.2f} ± {std:.2f} | "
+            f"{sum(v >= 0.9 for v in success)}/{len(success)} | {sum(v >= 0.8 for v in success)}/{len(success)} | {shifts} |"
+        )
+    return "\n".join(lines) + "\n"
 
-    runs = json.loads((out / "results.json").read_text())["runs"]
-    lines = ["", "Per run (probe at the step before the go step, 10 episodes per target):", "",
-             "| task | hypothesis | steps | seed | success | probe accuracy | cue shift |", "|---|---|---|---|---|---|---|"]
+
+def per_run_table(runs: list[dict]) -> str:
+    """Every run's success, probe accuracy and cue shift (probe at the step before the go step)."""
+    lines = ["| task | hypothesis | steps | seed | success | probe accuracy | cue shift |", "|---|---|---|---|---|---|---|"]
     for r in sorted(runs, key=lambda r: (r["task"], r["variant"], r["steps"], r["seed"])):
         lines.append(
             f"| {r['task']} | {r['variant']} | {r['steps']} | {r['seed']} | {r['success']:.2f} | "
             f"{r.get('probe_accuracy', '-')} | {r.get('cue_shift', '-')} |"
         )
-    with (out / "results.md").open("a") as handle:
-        handle.write("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

@@ -183,4 +183,7 @@ def test_seed_sweep_trains_a_two_stage_run_in_memory_and_probes_it(tmp_path):
     assert any(flag == f"--policy.frozen_encoder_path={stage1}/checkpoints/last/pretrained_model" for flag in run["flags"])
     assert 0.0 <= run["probe_accuracy"] <= 1.0 and run["cue_shift"] >= 0.0
     assert not (stage1 / "checkpoints").exists()  # weights of both stages deleted after the probe
-    assert "| cue_recall_delay38 | DP-VPWEM two-stage | 4 | 1 |" in (tmp_path / "results.md").read_text()
+    hypotheses = (tmp_path / "hypotheses.md").read_text()  # every run: per hypothesis, then per run
+    assert "| cue_recall_delay38 | DP-VPWEM two-stage | 4 | 1 | " in hypotheses
+    memory_off_row = next(line for line in hypotheses.splitlines() if line.startswith("| cue_recall_delay38 | DP (memory off) | 4 | 1 | "))
+    assert memory_off_row.endswith("| - |")  # no cue shift without episodic memory
