@@ -59,6 +59,9 @@ HYPOTHESES = [
     # and survives only through the recurrent summary caches. A cache that holds every push tests whether
     # that recurrence is what fails (not a fix: S must not have to grow with the delay).
     Variant("DP-VPWEM memory batch-norm + cache 24", ("--policy.memory_norm=batch", "--policy.cache_size=24")),
+    # The general alternative: a training signal through the recurrence (truncated BPTT over 20 replayed
+    # pushes, all of them before the go step at delay 100).
+    Variant("DP-VPWEM memory batch-norm + BPTT 20", ("--policy.memory_norm=batch", "--policy.compressor_bptt_pushes=20")),
 ]
 PROBE_EPISODES_PER_TARGET = 10
 

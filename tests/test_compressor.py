@@ -146,3 +146,22 @@ def test_dropout_is_in_the_training_pass_only_whatever_the_module_mode():
     assert not torch.allclose(compressor(frames, timesteps, valid), compressor(frames, timesteps, valid))
     compressor.eval()  # without dropout the training forward is exactly the unrolled inference
     torch.testing.assert_close(compressor(frames, timesteps, valid), unroll(compressor, frames)[1][-1])
+
+
+def test_bptt_pushes_change_the_gradient_not_the_memory():
+    """Keeping the graph of the last K replayed pushes gives the same memory, but the loss now reaches the
+    weights through those passes too (truncated back-propagation through the recurrence)."""
+    compressor = make_compressor()
+    frames, timesteps, valid = torch.randn(2, 6, DIM), torch.arange(6).expand(2, -1), torch.ones(2, 6, dtype=torch.bool)
+    gradients = []
+    for bptt in (0, 3):
+        compressor.zero_grad()
+        memory = compressor(frames, timesteps, valid, bptt_pushes=bptt)
+        memory.square().sum().backward()
+        gradients.append((memory.detach(), compressor.frame_proj.weight.grad.clone()))
+    torch.testing.assert_close(gradients[0][0], gradients[1][0])
+    assert not torch.allclose(gradients[0][1], gradients[1][1])
+    with pytest.raises(ValueError, match="compressor_bptt_pushes"):
+        from helpers import tiny_config
+
+        tiny_config(compressor_bptt_pushes=-1)

@@ -8,8 +8,10 @@ Each *push* of a frame embedding o_tau does, for every batch row selected by ``m
    code's finite receptive field of N*S pushes) to that block's summary cache (FIFO, S entries, detached);
 4. the episodic memory is an output projection of the last block's output.
 
-All cached tensors are detached: history reaches the present only through cached embeddings, never
-through back-propagation in time. Rows that are not pushed keep their caches and memory unchanged.
+Cached tensors are detached: history reaches the present only through cached embeddings, not through
+back-propagation in time, unless training asks for truncated back-propagation through the last K replayed
+pushes (``forward(..., bptt_pushes=K)``), which is the only way a loss at the go step can teach earlier passes
+what to keep. Rows that are not pushed keep their caches and memory unchanged.
 """
 
 from __future__ import annotations
@@ -146,21 +148,26 @@ class ContextualMemoryCompressor(nn.Module):
         content = F.layer_norm(frames, frames.shape[-1:])
         return content + self.time_embedding(timesteps.float()).to(frames.dtype)
 
-    def push(self, state: CompressorState, frames: Tensor, timesteps: Tensor, mask: Tensor) -> CompressorState:
+    def push(
+        self, state: CompressorState, frames: Tensor, timesteps: Tensor, mask: Tensor, keep_graph: bool = False
+    ) -> CompressorState:
         """Push one frame per row. frames (B, D) working-memory embeddings leaving the window; timesteps (B,)
-        their episode frame index; mask (B,) bool selects the rows that push."""
+        their episode frame index; mask (B,) bool selects the rows that push. ``keep_graph`` (training only)
+        caches the blocks' outputs without detaching them, so a later loss reaches this pass's weights."""
         obs_cache, obs_valid = fifo_append(state.obs_cache, state.obs_valid, self.stamp(frames, timesteps).detach(), mask)
         cached, memory = self.compress(obs_cache, obs_valid, state.summaries, state.summary_valid)
-        summaries, summary_valid = fifo_append(state.summaries, state.summary_valid, cached.detach(), mask, slot_dim=2)
+        cached = cached if keep_graph else cached.detach()
+        summaries, summary_valid = fifo_append(state.summaries, state.summary_valid, cached, mask, slot_dim=2)
         memory = torch.where(mask[:, None, None], memory, state.memory)
         return CompressorState(obs_cache, obs_valid, summaries, summary_valid, memory)
 
-    def forward(self, frames: Tensor, timesteps: Tensor, valid: Tensor) -> Tensor:
+    def forward(self, frames: Tensor, timesteps: Tensor, valid: Tensor, bptt_pushes: int = 0) -> Tensor:
         """Episodic memory after pushing a sequence of frames (training path).
 
         frames (B, K, D), timesteps (B, K), valid (B, K) right-aligned (a row's pushes occupy its last slots).
         Only the last pass keeps a gradient (and, in train mode, dropout): earlier passes just fill the
-        (detached) caches, exactly as :meth:`push` does at inference.
+        (detached) caches, exactly as :meth:`push` does at inference; with ``bptt_pushes = K`` the last K of
+        them keep their graph too (same values, gradient through the recurrence at K times the cost).
         Returns (B, M, D).
         """
         batch, n_frames = valid.shape
@@ -170,11 +177,15 @@ class ContextualMemoryCompressor(nn.Module):
             raise ValueError("Memory frames must be right-aligned: a valid slot cannot precede an invalid one.")
         # The prefix only rebuilds what inference would have cached, so it runs as inference does: without
         # gradient and without dropout. Only the last pass is a training pass.
+        first = int(valid.any(dim=0).long().argmax()) if bool(valid.any()) else n_frames
+        split = max(first, n_frames - 1 - bptt_pushes)  # pushes [first, split) without graph, [split, n-1) with
         with torch.no_grad(), record_function("vpwem.compressor_prefix"):
             state = self.empty_state(batch)
-            first = int(valid.any(dim=0).long().argmax()) if bool(valid.any()) else n_frames
-            for k in range(first, n_frames - 1):  # leading slots that no row uses change nothing: skip
+            for k in range(first, split):  # leading slots that no row uses change nothing: skip
                 state = self.push(state, frames[:, k], timesteps[:, k], valid[:, k])
+        with record_function("vpwem.compressor_bptt_pushes"):
+            for k in range(split, n_frames - 1):
+                state = self.push(state, frames[:, k], timesteps[:, k], valid[:, k], keep_graph=True)
         with record_function("vpwem.compressor_last_pass"):
             last = valid[:, -1]
             obs_cache, obs_valid = fifo_append(

@@ -99,6 +99,9 @@ class MemoryPolicyConfig(PreTrainedConfig):
     memory_dropout: float = 0.3  # whole-set zeroing of the episodic memory per training sample
     # Learning rate of the compressor relative to `optimizer_lr` (its own AdamW parameter group).
     compressor_lr_scale: float = 1.0
+    # Truncated back-propagation through the last K compressor passes a training sample replays (0 = the
+    # paper: only the last pass learns, so nothing teaches earlier passes to keep what matters later).
+    compressor_bptt_pushes: int = 0
     # How the episodic memory is normalised before the denoiser reads it. "none": as the compressor outputs it
     # (the paper). "batch": BatchNorm of every memory token's features over the batch (running statistics at
     # inference), so the part of the memory that differs between episodes reaches the denoiser at unit scale
@@ -182,6 +185,7 @@ class MemoryPolicyConfig(PreTrainedConfig):
         _choice("prediction_type", self.prediction_type, ("epsilon", "sample"))
         _require(0.0 <= self.memory_dropout < 1.0, f"`memory_dropout` must be in [0, 1), got {self.memory_dropout}.")
         _require(self.compressor_lr_scale > 0, f"`compressor_lr_scale` must be > 0, got {self.compressor_lr_scale}.")
+        _require(self.compressor_bptt_pushes >= 0, f"`compressor_bptt_pushes` must be >= 0, got {self.compressor_bptt_pushes}.")
         _require(0.0 <= self.ema_decay < 1.0, f"`ema_decay` must be in [0, 1), got {self.ema_decay}.")
         _require_divides("compressor_heads", self.compressor_heads, self.dim_model)
         _require(

@@ -276,7 +276,7 @@ class VpwemPolicy(PreTrainedPolicy):
         # cached frames are detached anyway: no graph through the encoder
         with torch.no_grad(), record_function("vpwem.encode_memory_frames"):
             memory_frames = self._encode_memory_frames(history, frames.positions, frames.valid)
-        episodic = self.model.compressor(memory_frames, frames.timesteps, frames.valid)
+        episodic = self.model.compressor(memory_frames, frames.timesteps, frames.valid, config.compressor_bptt_pushes)
         return working, episodic, {"memory_frames": frames.valid.sum(1).float().mean().item()}
 
     def _memory_schedule(self, current: Tensor, history_frames: int) -> MemoryFrames:
@@ -338,7 +338,7 @@ class VpwemPolicy(PreTrainedPolicy):
         frames = self._memory_schedule(current, history)
         memory_rows = (index - current)[:, None] + frames.timesteps  # (B, K) global indices
         memory_frames = store.gather(memory_rows) * frames.valid[..., None]  # (B, K, D)
-        episodic = self.model.compressor(memory_frames, frames.timesteps, frames.valid)
+        episodic = self.model.compressor(memory_frames, frames.timesteps, frames.valid, config.compressor_bptt_pushes)
         return working, episodic, {"memory_frames": frames.valid.sum(1).float().mean().item()}
 
     def _check_store_against_batch(self, store: EmbeddingStore, frames: dict[str, Tensor], index: Tensor) -> None:
