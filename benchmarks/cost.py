@@ -83,13 +83,18 @@ INFERENCE_ROWS = ("DP L=2", "DP-VPWEM two-stage")  # same encoder and denoiser, 
 INFERENCE_STEPS = (10, 100, 1000)
 
 
+def random_frame(policy) -> dict:
+    """One raw frame (batch 1) of every input the policy reads: latency does not depend on the values."""
+    return {key: torch.rand(1, *ft.shape) for key, ft in policy.config.input_features.items()}
+
+
 def paired_inference_latency(checkpoints: dict[str, Path], steps: tuple[int, ...] = INFERENCE_STEPS) -> dict:
     """Seconds per decision (a select_action call that denoises) at the given episode steps, batch 1, raw
     frames. The policies run interleaved, one call each per env step, so machine noise hits them alike."""
     from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy
 
     policies = {name: VpwemPolicy.from_pretrained(path).eval() for name, path in checkpoints.items()}
-    frames = {name: {k: torch.rand(1, *ft.shape) for k, ft in p.config.input_features.items()} for name, p in policies.items()}
+    frames = {name: random_frame(policy) for name, policy in policies.items()}
     times = {name: {} for name in policies}
     with torch.inference_mode():
         for name, policy in policies.items():  # warm-up (first calls allocate and pick kernels), then fresh episodes
@@ -116,7 +121,7 @@ def episode_age_latency(checkpoint: Path, old_step: int = 1000, decisions: int =
     from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy
 
     young, old = (VpwemPolicy.from_pretrained(checkpoint).eval() for _ in range(2))
-    frame = {k: torch.rand(1, *ft.shape) for k, ft in young.config.input_features.items()}
+    frame = random_frame(young)
     period = young.config.n_action_steps
     times = {"young": [], "old": []}
     with torch.inference_mode():

@@ -149,7 +149,7 @@ class VpwemPolicy(PreTrainedPolicy):
             config.longest_training_episode = EpisodeBounds.from_meta(dataset_meta).longest_episode
             if config.frozen_encoder_path is not None and config.pretrained_path is None:
                 load_frozen_encoder(self.model.encoder, config.frozen_encoder_path)
-            _warn_if_history_is_cut(config, dataset_meta)
+            _warn_if_history_is_cut(config)
         self.ema = ExponentialMovingAverage(self.model, config.ema_decay, config.ema_warmup) if config.use_ema else None
         self.noise_scheduler = make_noise_scheduler(config)
         self.reset()
@@ -453,7 +453,7 @@ class VpwemPolicy(PreTrainedPolicy):
             )
         leaving = memory.window[:, 0]  # frame (step - L); a first-frame copy while that is < 0
         step = memory.step + 1
-        self._warn_once_past_the_longest_training_episode(int(step.max()))
+        self._warn_once_past_the_longest_training_episode(step)
         out_frame = step - n_obs  # episode index of the frame leaving the window now
         state = memory.compressor_state
         if state is not None:
@@ -463,9 +463,13 @@ class VpwemPolicy(PreTrainedPolicy):
         window = torch.cat([memory.window[:, 1:], embedding[:, None]], dim=1)
         self._memory = InferenceMemory(step=step, window=window, compressor_state=state)
 
-    def _warn_once_past_the_longest_training_episode(self, step: int) -> None:
+    def _warn_once_past_the_longest_training_episode(self, step: Tensor) -> None:
+        """step (B,): the newest frame's episode index per row (read back only while a warning is still due)."""
         longest = self.config.longest_training_episode
-        if longest is None or step < longest or self._warned_long_episode:
+        if longest is None or self._warned_long_episode:
+            return
+        step = int(step.max())
+        if step < longest:
             return
         self._warned_long_episode = True
         logging.warning(
@@ -529,11 +533,11 @@ def select_by_past_actions(samples: Tensor, executed: Tensor | None, step: Tenso
     return samples[torch.arange(samples.shape[0], device=samples.device), best]
 
 
-def _warn_if_history_is_cut(config: VpwemConfig, dataset_meta) -> None:
+def _warn_if_history_is_cut(config: VpwemConfig) -> None:
     """One warning when training histories are shorter than the dataset's longest episode."""
     if not config.use_episodic_memory:
         return
-    longest = EpisodeBounds.from_meta(dataset_meta).longest_episode
+    longest = config.longest_training_episode
     history = config.max_history_frames if config.uses_embedding_store else config.delta_window_history
     if history is None or history >= longest:
         return
