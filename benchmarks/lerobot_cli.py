@@ -26,16 +26,16 @@ EVAL_SEED = 10_000  # evaluation env seeds start here; demos use seeds from 0, s
 _PROGRESS = re.compile(rb"\| *(\d+)/(\d+) \[")
 
 
-def run_logged(command: list[str], log: Path, label: str | None = None) -> float:
-    """Run ``command`` with its output in ``log``; returns the wall-clock seconds. With ``label``, a progress
-    line follows the last tqdm counter the command prints (its steps or eval batches)."""
+def run_logged(command: list[str], log: Path, label: str | None = None, cwd: Path | None = None) -> float:
+    """Run ``command`` (in ``cwd``) with its output in ``log``; returns the wall-clock seconds. With ``label``, a
+    progress line follows the last tqdm counter the command prints (its steps or eval batches)."""
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
     log.parent.mkdir(parents=True, exist_ok=True)
     start = time.time()
     bar = tqdm(desc=label, disable=label is None, leave=False, dynamic_ncols=True)
     with (
         log.open("wb") as handle,
-        subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env) as process,
+        subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, cwd=cwd) as process,
     ):
         while chunk := process.stdout.read1(65536):
             handle.write(chunk)

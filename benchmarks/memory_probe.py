@@ -91,8 +91,8 @@ def probe(
         if hold_still and t < probe_env.go_step:
             actions = np.stack([cue_recall_expert(env) for env in envs])
         observations = [env.step(action)[0] for env, action in zip(envs, actions)]
-    finals = np.array([env.x for env in envs])
-    success = np.abs(finals - probe_env.targets[labels.numpy()]) < probe_env.success_threshold
+    finals = np.array([env.pointer for env in envs])  # (E, pointer_dims)
+    success = np.linalg.norm(finals - probe_env.targets[labels.numpy()], axis=1) < probe_env.success_threshold
     per_target = [float(success[labels.numpy() == k].mean()) for k in range(probe_env.n_choices)]
     return {"rows": rows, "success_per_target": per_target, "chance": 1 / probe_env.n_choices}
 

@@ -62,6 +62,13 @@ HYPOTHESES = [
     # The general alternative: a training signal through the recurrence (truncated BPTT over 20 replayed
     # pushes, all of them before the go step at delay 100).
     Variant("DP-VPWEM memory batch-norm + BPTT 20", ("--policy.memory_norm=batch", "--policy.compressor_bptt_pushes=20")),
+    # A training signal for keeping every pushed frame: reconstruct a random pushed frame from the memory
+    # (nn/recall.py), alone and with the gradient through the recurrence.
+    Variant("DP-VPWEM memory batch-norm + recall", ("--policy.memory_norm=batch", "--policy.memory_recall_weight=1")),
+    Variant(
+        "DP-VPWEM memory batch-norm + recall + BPTT 20",
+        ("--policy.memory_norm=batch", "--policy.memory_recall_weight=1", "--policy.compressor_bptt_pushes=20"),
+    ),
 ]
 PROBE_EPISODES_PER_TARGET = 10
 

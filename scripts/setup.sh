@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Create (or reuse) the project venv and install lerobot-vpwem into it, editable, with the dev extras.
+# Create (or reuse) the project venv and install lerobot-vpwem into it, editable, with the dev extras, and the
+# simulated robot / expert teleoperator plugins (plugins/: --robot.type=vpwem_sim, --teleop.type=vpwem_expert).
 # The venv lives outside the checkout so every clone on this machine (CI included) reuses the one large
 # torch install; override with VPWEM_VENV=/path. Prints the venv's python path on its last line.
 set -euo pipefail
@@ -24,5 +25,6 @@ if [ ! -x "$VENV/bin/python" ]; then
   "$VENV/bin/python" -m pip install -q --upgrade pip >&2
 fi
 # Installs nothing new when the venv is already complete (torch, lerobot, ... are reused).
-"$VENV/bin/python" -m pip install -q -e ".[dev]" >&2
+"$VENV/bin/python" -m pip install -q -e ".[dev]" -e plugins/lerobot_robot_vpwem_sim \
+  -e plugins/lerobot_teleoperator_vpwem_expert >&2
 echo "$VENV/bin/python"

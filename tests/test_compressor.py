@@ -165,3 +165,21 @@ def test_bptt_pushes_change_the_gradient_not_the_memory():
         from helpers import tiny_config
 
         tiny_config(compressor_bptt_pushes=-1)
+
+
+def test_the_recall_loss_reads_only_pushed_frames_and_is_zero_without_a_push():
+    from lerobot_vpwem.nn.recall import MemoryRecallHead
+
+    torch.manual_seed(0)
+    head = MemoryRecallHead(dim=8, n_tokens=2)
+    memory = torch.randn(3, 2, 8, requires_grad=True)
+    frames = torch.randn(3, 4, 8)
+    valid = torch.tensor([[False, False, True, True], [False, False, False, False], [True, True, True, True]])
+    frames[0, :2] = float("nan")  # a slot that was not pushed must never be a row's target
+    frames[1] = 0.0  # a row with no push: its (zero) slots are drawn, and its error is 0
+    timesteps = torch.arange(4).expand(3, -1) * 5
+    error = head.loss(memory, frames, timesteps, valid)
+    assert error.shape == (3,) and torch.isfinite(error).all()
+    assert error[1] == 0 and (error[[0, 2]] > 0).all()
+    error.sum().backward()
+    assert memory.grad[[0, 2]].abs().sum() > 0  # the loss reaches the memory it reads

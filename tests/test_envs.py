@@ -74,8 +74,8 @@ def test_cue_recall_spaces(obs_type):
 
 def test_cue_recall_layout():
     env = CueRecall(n_choices=4, cue_steps=3, go_step=5, episode_length=8)
-    np.testing.assert_allclose(env.targets, [-0.75, -0.25, 0.25, 0.75])
-    np.testing.assert_allclose(CueRecall().targets, [-0.75, 0.0, 0.75])
+    np.testing.assert_allclose(env.targets[:, 0], [-0.75, -0.25, 0.25, 0.75])
+    np.testing.assert_allclose(CueRecall().targets[:, 0], [-0.75, 0.0, 0.75])
     obs, _ = env.reset(seed=0, options={"target": 2})
     np.testing.assert_array_equal(obs["agent_pos"], [0, 0, 1, 0, 0, 0])
     obs, *_ = env.step(np.array([0.4]))

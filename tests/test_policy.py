@@ -293,6 +293,20 @@ def test_memory_batch_norm_reads_a_normalised_memory_and_is_off_by_default():
         tiny_policy(memory_norm="layer")
 
 
+def test_the_recall_loss_is_off_by_default_and_trains_the_compressor_when_on():
+    assert not any("recall_head" in key for key in tiny_policy().state_dict())
+    policy = tiny_policy(memory_recall_weight=1.0).train()
+    loss, info = policy(train_batch(policy, batch_size=8))
+    assert info["recall_loss"] > 0 and float(loss) > info["loss"]  # the total adds the weighted recall error
+    loss.backward()
+    assert policy.model.recall_head.net[0].weight.grad.abs().sum() > 0
+    assert policy.model.compressor.queries.grad.abs().sum() > 0
+    per_sample, _ = policy(train_batch(policy, batch_size=8), reduction="none")
+    assert per_sample.shape == (8,)
+    with pytest.raises(ValueError, match="memory_recall_weight"):
+        tiny_config(memory_recall_weight=-1.0)
+
+
 def test_select_action_and_predict_action_chunk_drivers_keep_the_same_memory():
     """Each call observes exactly one frame, so a driver that only calls predict_action_chunk (one per tick)
     and one that only calls select_action hold the same memory after the same frames."""
@@ -320,6 +334,28 @@ def test_an_episode_longer_than_any_training_episode_warns_once_until_reset(capl
     for _ in range(3):
         policy.select_action(frame())
     assert len(caplog.records) == 1
+
+
+def test_a_continuous_rollout_can_restart_the_memory_or_refuse_past_the_longest_training_episode():
+    restarting = tiny_policy(on_long_episode="reset").eval()
+    restarting.config.longest_training_episode = 5
+    steps = []
+    for _ in range(12):
+        restarting.select_action(frame())
+        steps.append(int(restarting.memory_state.step[0]))
+    assert steps == [0, 1, 2, 3, 4, 0, 1, 2, 3, 4, 0, 1]  # never a time stamp the training data did not have
+
+    refusing = tiny_policy(on_long_episode="error").eval()
+    refusing.config.longest_training_episode = 5
+    for _ in range(5):
+        refusing.select_action(frame())
+    with pytest.raises(RuntimeError, match="--policy.on_long_episode=reset"):
+        refusing.select_action(frame())
+
+
+def test_an_unknown_long_episode_mode_is_refused():
+    with pytest.raises(ValueError, match="on_long_episode"):
+        tiny_config(on_long_episode="ignore")
 
 
 def test_lerobots_async_policy_server_refuses_vpwem():

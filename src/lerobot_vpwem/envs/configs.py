@@ -58,11 +58,13 @@ class CueRecallEnv(_TaskKnobsEnv):
     render_mode: str = "rgb_array"
     observation_height: int = 32
     observation_width: int = 32
+    pointer_dims: int = 1  # 2: a pointer in the plane (two actions; lerobot-rollout 0.6 cannot drive one)
     features_map: dict[str, str] = field(default_factory=_features_map)
 
     def __post_init__(self):
         self.features = _features(
-            self.n_choices + 2, 1, self.obs_type, self.observation_height, self.observation_width
+            len(cue_recall.state_names(self.n_choices, self.pointer_dims)), self.pointer_dims, self.obs_type,
+            self.observation_height, self.observation_width,
         )
 
 

@@ -17,6 +17,7 @@ from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 SUMMARY_CACHE_MODES = ("output", "input")
 MEMORY_FRAME_CHOICES = ("random", "first")
 HISTORY_SAMPLINGS = ("strided", "dense")
+LONG_EPISODE_MODES = ("warn", "reset", "error")
 MEMORY_NORMS = ("none", "batch")
 NOISE_SCHEDULERS = ("DDPM", "DDIM")
 # History that stock `lerobot-train` fetches per end-to-end sample when `max_history_frames` is None: it builds
@@ -53,10 +54,14 @@ class MemoryPolicyConfig(PreTrainedConfig):
     history_sampling: str = "strided"
     # What the policy knows about its training data (set from the dataset at training time, saved with the
     # checkpoint): its frame rate (training samples locate themselves in their episode from
-    # `timestamp * dataset_fps`; the push schedule is in frames) and its longest episode (inference warns once
-    # when an episode runs past it without a reset(): time stamps beyond it were never trained on).
+    # `timestamp * dataset_fps`; the push schedule is in frames; inference warns once when a paced control
+    # loop runs at another rate) and its longest episode.
     dataset_fps: float | None = None
     longest_training_episode: int | None = None
+    # What inference does when an episode runs past the longest training episode without a reset() (episode
+    # time stamps beyond it were never trained on; lerobot-rollout's sentry / highlight / base strategies
+    # never reset): "warn" once, "reset" the memory and go on as from a new episode, or "error".
+    on_long_episode: str = "warn"
 
     # --- Two-stage training (frozen encoder + embedding store) -------------------------------------
     # Stage 2: path to a stage-1 checkpoint (`.../pretrained_model`, e.g. a `use_episodic_memory=false` run).
@@ -102,6 +107,10 @@ class MemoryPolicyConfig(PreTrainedConfig):
     # Truncated back-propagation through the last K compressor passes a training sample replays (0 = the
     # paper: only the last pass learns, so nothing teaches earlier passes to keep what matters later).
     compressor_bptt_pushes: int = 0
+    # Weight of an auxiliary recall loss (0 = the paper: none): from the episodic memory and the time stamp of
+    # one frame the sample pushed (drawn at random), a small head must reconstruct that frame's embedding, so
+    # the memory is trained to keep every pushed frame, not only what the current action needs.
+    memory_recall_weight: float = 0.0
     # How the episodic memory is normalised before the denoiser reads it. "none": as the compressor outputs it
     # (the paper). "batch": BatchNorm of every memory token's features over the batch (running statistics at
     # inference), so the part of the memory that differs between episodes reaches the denoiser at unit scale
@@ -180,12 +189,14 @@ class MemoryPolicyConfig(PreTrainedConfig):
         _choice("summary_cache_mode", self.summary_cache_mode, SUMMARY_CACHE_MODES)
         _choice("memory_frame_choice", self.memory_frame_choice, MEMORY_FRAME_CHOICES)
         _choice("history_sampling", self.history_sampling, HISTORY_SAMPLINGS)
+        _choice("on_long_episode", self.on_long_episode, LONG_EPISODE_MODES)
         _choice("memory_norm", self.memory_norm, MEMORY_NORMS)
         _choice("noise_scheduler_type", self.noise_scheduler_type, NOISE_SCHEDULERS)
         _choice("prediction_type", self.prediction_type, ("epsilon", "sample"))
         _require(0.0 <= self.memory_dropout < 1.0, f"`memory_dropout` must be in [0, 1), got {self.memory_dropout}.")
         _require(self.compressor_lr_scale > 0, f"`compressor_lr_scale` must be > 0, got {self.compressor_lr_scale}.")
         _require(self.compressor_bptt_pushes >= 0, f"`compressor_bptt_pushes` must be >= 0, got {self.compressor_bptt_pushes}.")
+        _require(self.memory_recall_weight >= 0, f"`memory_recall_weight` must be >= 0, got {self.memory_recall_weight}.")
         _require(0.0 <= self.ema_decay < 1.0, f"`ema_decay` must be in [0, 1), got {self.ema_decay}.")
         _require_divides("compressor_heads", self.compressor_heads, self.dim_model)
         _require(

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -27,7 +27,9 @@ from lerobot_vpwem.nn.compressor import CompressorState, ContextualMemoryCompres
 from lerobot_vpwem.nn.denoiser import CausalTransformerDenoiser, MemoryConditionedDenoiser
 from lerobot_vpwem.nn.ema import ExponentialMovingAverage
 from lerobot_vpwem.nn.encoder import ObservationEncoder
+from lerobot_vpwem.nn.recall import MemoryRecallHead
 from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig
+from lerobot_vpwem.policies.vpwem.control_rate import ControlRateCheck
 from lerobot_vpwem.policies.vpwem.embedding_store import (
     EmbeddingStore,
     default_store_dir,
@@ -64,6 +66,11 @@ class VpwemModel(nn.Module):
                 cache_mode=config.summary_cache_mode,
             )
             if config.use_episodic_memory
+            else None
+        )
+        self.recall_head = (
+            MemoryRecallHead(config.dim_model, config.n_memory_tokens)
+            if config.memory_recall_weight > 0 and config.use_episodic_memory
             else None
         )
         # Identity for memory_norm="none", so such checkpoints hold no extra weights.
@@ -105,6 +112,16 @@ class VpwemModel(nn.Module):
             dropout=config.denoiser_dropout,
             attn_dropout=config.denoiser_attn_dropout,
         )
+
+
+@dataclass(frozen=True)
+class EncodedHistory:
+    """What a training batch's histories give the losses."""
+
+    working: Tensor | None  # (B, L, D) working memory
+    episodic: Tensor | None  # (B, M, D) episodic memory; None without episodic memory
+    info: dict  # scalars to log
+    recall: Tensor | None  # (B,) auxiliary recall error (memory_recall_weight > 0)
 
 
 @dataclass(frozen=True)
@@ -152,6 +169,8 @@ class VpwemPolicy(PreTrainedPolicy):
             _warn_if_history_is_cut(config)
         self.ema = ExponentialMovingAverage(self.model, config.ema_decay, config.ema_warmup) if config.use_ema else None
         self.noise_scheduler = make_noise_scheduler(config)
+        # Warns once when a paced control loop runs at another rate than the training data (control_rate.py).
+        self.control_rate = ControlRateCheck(config.dataset_fps)
         self.reset()
 
     # --- LeRobot hooks ---------------------------------------------------------------------------------
@@ -206,6 +225,7 @@ class VpwemPolicy(PreTrainedPolicy):
             self.ema.update(self.model)
 
     def reset(self) -> None:
+        self.control_rate.reset()
         self._memory: InferenceMemory | None = None
         self._warned_long_episode = False
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
@@ -244,22 +264,37 @@ class VpwemPolicy(PreTrainedPolicy):
         # NaN / Inf are scanned for on the first batch only: a full scan of every history costs a pass over it.
         data = prepare_training_batch(batch, self.config, self.model.encoder.input_keys, check_finite=not self._scanned)
         self._scanned = True
-        working, episodic, info = self._encode_history(data)
-        episodic = self._drop_memory(self.model.normalize_memory(episodic))
-        loss = self._diffusion_loss(data.action, working, episodic)  # (B, T_a, A)
+        history = self._encode_history(data)
+        episodic = self._drop_memory(self.model.normalize_memory(history.episodic))
+        loss = self._diffusion_loss(data.action, history.working, episodic)  # (B, T_a, A)
         weight = self._loss_weight(data, loss)
         per_sample = (loss * weight).sum(dim=(1, 2)) / weight.sum(dim=(1, 2)).clamp(min=1)
+        total = (loss * weight).sum() / weight.sum().clamp(min=1)
+        info = history.info
         info["loss"] = per_sample.mean().item()
+        if history.recall is not None:  # (B,) auxiliary recall error, 0 for samples that pushed nothing
+            info["recall_loss"] = history.recall.mean().item()
+            per_sample = per_sample + self.config.memory_recall_weight * history.recall
+            total = total + self.config.memory_recall_weight * history.recall.mean()
         if reduction == "none":
             return per_sample, info
-        return (loss * weight).sum() / weight.sum().clamp(min=1), info
+        return total, info
 
     def encode_history(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None, dict]:
         """Working memory (B, L, D) and episodic memory (B, M, D) (None when off) of a LeRobot training batch."""
         data = prepare_training_batch(batch, self.config, self.model.encoder.input_keys, check_finite=True)
-        return self._encode_history(data)
+        history = self._encode_history(data)
+        return history.working, history.episodic, history.info
 
-    def _encode_history(self, data: TrainingBatch) -> tuple[Tensor, Tensor | None, dict]:
+    def _compress(self, memory_frames: Tensor, frames: MemoryFrames) -> EncodedHistory:
+        """The episodic memory after a sample's pushes (B, K, D), and the recall error when that loss is on."""
+        episodic = self.model.compressor(memory_frames, frames.timesteps, frames.valid, self.config.compressor_bptt_pushes)
+        head = self.model.recall_head
+        recall = head.loss(episodic, memory_frames, frames.timesteps, frames.valid) if head is not None else None
+        info = {"memory_frames": frames.valid.sum(1).float().mean().item()}
+        return EncodedHistory(working=None, episodic=episodic, info=info, recall=recall)
+
+    def _encode_history(self, data: TrainingBatch) -> EncodedHistory:
         if self.config.uses_embedding_store:
             return self._history_from_store(data)
         config, encoder = self.config, self.model.encoder
@@ -270,14 +305,13 @@ class VpwemPolicy(PreTrainedPolicy):
             working = encoder(_flatten_time({key: value[:, -n_obs:] for key, value in history.items()}))
             working = working.view(batch_size, n_obs, -1)
         if self.model.compressor is None:
-            return working, None, {}
+            return EncodedHistory(working, None, {}, None)
 
         frames = self._memory_schedule(data.frame_index, config.delta_window_history)
         # cached frames are detached anyway: no graph through the encoder
         with torch.no_grad(), record_function("vpwem.encode_memory_frames"):
             memory_frames = self._encode_memory_frames(history, frames.positions, frames.valid)
-        episodic = self.model.compressor(memory_frames, frames.timesteps, frames.valid, config.compressor_bptt_pushes)
-        return working, episodic, {"memory_frames": frames.valid.sum(1).float().mean().item()}
+        return replace(self._compress(memory_frames, frames), working=working)
 
     def _memory_schedule(self, current: Tensor, history_frames: int) -> MemoryFrames:
         """The frames each sample (episode frame index ``current`` (B,)) has pushed, within ``history_frames``
@@ -324,7 +358,7 @@ class VpwemPolicy(PreTrainedPolicy):
         root = Path(config.embedding_store_dir) if config.embedding_store_dir else default_store_dir()
         return load_or_build_store(dataset, encode, normalize, keys, config.dim_model, key, root)
 
-    def _history_from_store(self, data: TrainingBatch) -> tuple[Tensor, Tensor | None, dict]:
+    def _history_from_store(self, data: TrainingBatch) -> EncodedHistory:
         """Working and episodic memory gathered from the store: no frame is decoded or encoded here."""
         config, store = self.config, self.embedding_store()
         index = data.index  # (B,) global frame index of each sample's current frame
@@ -332,14 +366,13 @@ class VpwemPolicy(PreTrainedPolicy):
         rows, _ = store.bounds.query(index.cpu(), torch.arange(1 - config.n_obs_steps, 1))
         working = store.gather(rows.to(index.device))  # (B, L, D), first-frame padding at episode starts
         if self.model.compressor is None:
-            return working, None, {}
+            return EncodedHistory(working, None, {}, None)
         current = store.bounds.frame_index(index.cpu()).to(index.device)  # (B,)
         history = config.max_history_frames or int(current.max()) + 1  # whole episodes unless capped
         frames = self._memory_schedule(current, history)
         memory_rows = (index - current)[:, None] + frames.timesteps  # (B, K) global indices
         memory_frames = store.gather(memory_rows) * frames.valid[..., None]  # (B, K, D)
-        episodic = self.model.compressor(memory_frames, frames.timesteps, frames.valid, config.compressor_bptt_pushes)
-        return working, episodic, {"memory_frames": frames.valid.sum(1).float().mean().item()}
+        return replace(self._compress(memory_frames, frames), working=working)
 
     def _check_store_against_batch(self, store: EmbeddingStore, frames: dict[str, Tensor], index: Tensor) -> None:
         """Once per run: the store must give the encoder's embedding of the batch's current frames (catches a
@@ -397,14 +430,15 @@ class VpwemPolicy(PreTrainedPolicy):
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """One action per env row (B, A). Every call observes one new frame; a chunk is denoised when the
         queue of executed actions runs dry."""
-        if self._action_queue:
-            self.observe(batch)
-        else:
-            chunk = self.predict_action_chunk(batch)  # (B, n_action_steps, A)
-            self._action_queue.extend(chunk.transpose(0, 1))
-        action = self._action_queue.popleft()
-        self._remember_executed(action)
-        return action
+        with self.control_rate.frame():
+            if self._action_queue:
+                self.observe(batch)
+            else:
+                chunk = self.predict_action_chunk(batch)  # (B, n_action_steps, A)
+                self._action_queue.extend(chunk.transpose(0, 1))
+            action = self._action_queue.popleft()
+            self._remember_executed(action)
+            return action
 
     def _remember_executed(self, action: Tensor) -> None:
         n_past = self.config.n_obs_steps - 1
@@ -418,15 +452,16 @@ class VpwemPolicy(PreTrainedPolicy):
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """The three steps of a decision: encode the new frame and update the caches, compress, denoise.
         Returns the next ``n_action_steps`` actions (B, n_action_steps, A)."""
-        self.observe(batch)
-        n_samples = self.config.ptp_num_samples
-        actions = self._denoise(n_samples)  # (B * n, T_a, A)
-        if n_samples > 1:
-            actions = select_by_past_actions(
-                actions.unflatten(0, (-1, n_samples)), self._executed, self._memory.step, self.config.n_obs_steps - 1
-            )
-        first = self.config.n_obs_steps - 1
-        return actions[:, first : first + self.config.n_action_steps]
+        with self.control_rate.frame():
+            self.observe(batch)
+            n_samples = self.config.ptp_num_samples
+            actions = self._denoise(n_samples)  # (B * n, T_a, A)
+            if n_samples > 1:
+                actions = select_by_past_actions(
+                    actions.unflatten(0, (-1, n_samples)), self._executed, self._memory.step, self.config.n_obs_steps - 1
+                )
+            first = self.config.n_obs_steps - 1
+            return actions[:, first : first + self.config.n_action_steps]
 
     @torch.no_grad()
     def observe(self, batch: dict[str, Tensor]) -> None:
@@ -438,6 +473,8 @@ class VpwemPolicy(PreTrainedPolicy):
         embedding = model.encoder(frame)  # (B, D)
         batch_size, n_obs = embedding.shape[0], self.config.n_obs_steps
         memory = self._memory
+        if memory is not None and self._past_the_longest_training_episode(memory.step + 1):
+            memory = self._memory = None  # on_long_episode="reset": this frame starts a new episode memory
         if memory is None:  # first frame of the episodes: pad the window with it, as training pads
             state = model.compressor.empty_state(batch_size) if model.compressor is not None else None
             self._memory = InferenceMemory(
@@ -453,7 +490,6 @@ class VpwemPolicy(PreTrainedPolicy):
             )
         leaving = memory.window[:, 0]  # frame (step - L); a first-frame copy while that is < 0
         step = memory.step + 1
-        self._warn_once_past_the_longest_training_episode(step)
         out_frame = step - n_obs  # episode index of the frame leaving the window now
         state = memory.compressor_state
         if state is not None:
@@ -463,20 +499,32 @@ class VpwemPolicy(PreTrainedPolicy):
         window = torch.cat([memory.window[:, 1:], embedding[:, None]], dim=1)
         self._memory = InferenceMemory(step=step, window=window, compressor_state=state)
 
-    def _warn_once_past_the_longest_training_episode(self, step: Tensor) -> None:
-        """step (B,): the newest frame's episode index per row (read back only while a warning is still due)."""
+    def _past_the_longest_training_episode(self, step: Tensor) -> bool:
+        """step (B,): the new frame's episode index per row (read back only while ``on_long_episode`` still has
+        something to do). True when the memory must restart (``on_long_episode="reset"``)."""
         longest = self.config.longest_training_episode
         if longest is None or self._warned_long_episode:
-            return
-        step = int(step.max())
-        if step < longest:
-            return
-        self._warned_long_episode = True
-        logging.warning(
-            "VPWEM has observed %d frames since reset(), more than the longest training episode (%d frames): its "
-            "episode time stamps are now beyond anything seen in training. Call policy.reset() at every episode "
-            "boundary (lerobot-eval and lerobot-rollout's episode recording do).", step + 1, longest,
+            return False
+        newest = int(step.max())
+        if newest < longest:
+            return False
+        what = (
+            f"VPWEM has observed {newest + 1} frames since reset(), more than the longest training episode "
+            f"({longest} frames): its episode time stamps are now beyond anything seen in training."
         )
+        mode = self.config.on_long_episode
+        if mode == "reset":
+            logging.info("%s The memory restarts from this frame (on_long_episode=reset).", what)
+            return True
+        fix = (
+            "Call policy.reset() at every episode boundary (lerobot-eval and lerobot-rollout's episodic strategy "
+            "do), or for continuous rollouts pass --policy.on_long_episode=reset."
+        )
+        if mode == "error":
+            raise RuntimeError(f"{what} {fix}")
+        self._warned_long_episode = True
+        logging.warning("%s %s", what, fix)
+        return False
 
     def _denoise(self, n_samples: int = 1) -> Tensor:
         """Reverse diffusion for every row of the current memory, ``n_samples`` chunks per row (row-major)."""
