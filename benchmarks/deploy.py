@@ -13,7 +13,7 @@ would check, from the robot's episode logs and the datasets the commands wrote:
     python benchmarks/deploy.py                  # the README's numbers (~10 min on 2 CPU cores)
     python benchmarks/deploy.py --budget smoke   # a few episodes and steps (~2 min)
 
-Writes ``--out`` (default ``outputs/deploy_report``): results.json and results.md.
+Writes ``--out`` (default ``outputs/deploy_report``): results.json, results.md and each command's log.
 """
 
 from __future__ import annotations
@@ -84,7 +84,8 @@ def alignment_error(episodes: list[dict], states: list[np.ndarray]) -> float:
     return max(float(np.abs(np.asarray(e["states"]) - s).max()) for e, s in zip(episodes, states))
 
 
-def run(budget: str, workdir: Path) -> dict:
+def run(budget: str, workdir: Path, log_dir: Path) -> dict:
+    """Run the four commands in ``workdir`` (their output in ``log_dir``) and check what they did."""
     commands = readme_commands()
     if budget == "smoke":
         commands = {name: with_flags(argv, SMOKE[name]) for name, argv in commands.items()}
@@ -99,7 +100,7 @@ def run(budget: str, workdir: Path) -> dict:
         log_path = flag(argv, "--robot.log_path") if name != "lerobot-train" else None
         if log_path and (workdir / log_path).exists():
             (workdir / log_path).unlink()  # the logs append; a rerun starts them afresh
-        seconds[name] = round(run_logged([str(BIN / name), *argv[1:]], workdir / "logs" / f"{name}.log", name, cwd=workdir), 1)
+        seconds[name] = round(run_logged([str(BIN / name), *argv[1:]], log_dir / f"{name}.log", name, cwd=workdir), 1)
     record, rollout, replay = (commands[n] for n in ("lerobot-record", "lerobot-rollout", "lerobot-replay"))
     recorded = read_episode_log(workdir / flag(record, "--robot.log_path"))
     deployed = read_episode_log(workdir / flag(rollout, "--robot.log_path"))
@@ -163,7 +164,7 @@ def main() -> None:
     parser.add_argument("--workdir", type=Path, default=Path.cwd(), help="where the commands run (their paths are relative)")
     parser.add_argument("--out", type=Path, default=Path("outputs/deploy_report"))
     args = parser.parse_args()
-    result = run(args.budget, args.workdir)
+    result = run(args.budget, args.workdir, args.out / "logs")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(result, indent=2))
     text = markdown(result)

@@ -197,7 +197,7 @@ def test_the_readme_section_has_the_four_commands_on_the_simulated_robot():
 def test_record_train_rollout_replay_through_lerobots_clis(tmp_path):
     """The README's commands with fewer episodes and steps: every dataset episode is exactly one env episode
     (record and rollout), and a replay reproduces the recorded states and outcome."""
-    result = deploy.run("smoke", tmp_path)
+    result = deploy.run("smoke", tmp_path, tmp_path / "logs")
     assert result["record"]["episodes"] == 3 and result["record"]["expert_success"] == 1.0
     assert result["record"]["dataset_vs_robot_max_abs_diff"] == 0.0
     assert result["rollout"]["episodes"] == 2

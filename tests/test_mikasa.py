@@ -306,3 +306,25 @@ def test_train_and_eval_through_the_cli(tmp_path):
     )
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 2 and "pc_success" in info["overall"]
+
+
+def test_the_simulated_robot_and_expert_teleoperator_run_a_mikasa_episode(tmp_path):
+    """--robot.type=vpwem_sim --robot.env.type=mikasa: proprio + cube features as `.pos` scalars, the expert
+    teleoperator solves the episode (ticks driven back to back: the window is wall-clock, the env is not)."""
+    from lerobot_robot_vpwem_sim import VpwemSim, VpwemSimConfig
+    from lerobot_teleoperator_vpwem_expert import VpwemExpert, VpwemExpertConfig
+
+    from lerobot_vpwem.deploy.sim_task import read_episode_log
+
+    robot = VpwemSim(VpwemSimConfig(env=MikasaEnv(), seed=5, log_path=tmp_path / "log.jsonl", episode_time_s=1e6))
+    robot.task.clock = iter(np.arange(0, 1e4, 0.04)).__next__  # one 25 fps tick per call
+    teleop = VpwemExpert(VpwemExpertConfig(noise=0.0))
+    teleop.connect()
+    robot.connect()
+    assert len(robot.action_features) == 4 and all(k.endswith(".pos") for k in robot.observation_features)
+    for _ in range(MikasaEnv().episode_length):
+        robot.get_observation()
+        robot.send_action(teleop.get_action())
+    robot.disconnect()
+    (episode,) = read_episode_log(tmp_path / "log.jsonl")
+    assert episode["seed"] == 5 and episode["success"] and not episode["cut"]
