@@ -62,12 +62,18 @@ HYPOTHESES = [
     # The general alternative: a training signal through the recurrence (truncated BPTT over 20 replayed
     # pushes, all of them before the go step at delay 100).
     Variant("DP-VPWEM memory batch-norm + BPTT 20", ("--policy.memory_norm=batch", "--policy.compressor_bptt_pushes=20")),
+    Variant("MaIL-VPWEM memory batch-norm", ("--policy.memory_norm=batch",), policy_type="mail_vpwem"),
     # A training signal for keeping every pushed frame: reconstruct a random pushed frame from the memory
     # (nn/recall.py), alone and with the gradient through the recurrence.
     Variant("DP-VPWEM memory batch-norm + recall", ("--policy.memory_norm=batch", "--policy.memory_recall_weight=1")),
     Variant(
         "DP-VPWEM memory batch-norm + recall + BPTT 20",
         ("--policy.memory_norm=batch", "--policy.memory_recall_weight=1", "--policy.compressor_bptt_pushes=20"),
+    ),
+    # Recall only what a time-only prior cannot predict (the part of a frame that differs between episodes).
+    Variant(
+        "DP-VPWEM memory batch-norm + residual recall",
+        ("--policy.memory_norm=batch", "--policy.memory_recall_weight=1", "--policy.memory_recall_target=residual"),
     ),
 ]
 PROBE_EPISODES_PER_TARGET = 10

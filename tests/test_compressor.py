@@ -183,3 +183,16 @@ def test_the_recall_loss_reads_only_pushed_frames_and_is_zero_without_a_push():
     assert error[1] == 0 and (error[[0, 2]] > 0).all()
     error.sum().backward()
     assert memory.grad[[0, 2]].abs().sum() > 0  # the loss reaches the memory it reads
+
+
+def test_the_residual_recall_target_is_what_a_time_only_prior_misses():
+    from lerobot_vpwem.nn.recall import MemoryRecallHead
+
+    torch.manual_seed(0)
+    head = MemoryRecallHead(dim=8, n_tokens=2, residual=True)
+    memory = torch.randn(6, 2, 8, requires_grad=True)
+    frames, valid = torch.randn(6, 3, 8), torch.ones(6, 3, dtype=torch.bool)
+    error = head.loss(memory, frames, torch.arange(3).expand(6, -1), valid)
+    error.sum().backward()
+    assert head.prior[0].weight.grad.abs().sum() > 0  # the prior is fitted to the frames
+    assert memory.grad.abs().sum() > 0  # and the memory is asked for the rest

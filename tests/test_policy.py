@@ -305,6 +305,8 @@ def test_the_recall_loss_is_off_by_default_and_trains_the_compressor_when_on():
     assert per_sample.shape == (8,)
     with pytest.raises(ValueError, match="memory_recall_weight"):
         tiny_config(memory_recall_weight=-1.0)
+    with pytest.raises(ValueError, match="memory_recall_target"):
+        tiny_config(memory_recall_target="logits")
 
 
 def test_select_action_and_predict_action_chunk_drivers_keep_the_same_memory():

@@ -18,6 +18,7 @@ SUMMARY_CACHE_MODES = ("output", "input")
 MEMORY_FRAME_CHOICES = ("random", "first")
 HISTORY_SAMPLINGS = ("strided", "dense")
 LONG_EPISODE_MODES = ("warn", "reset", "error")
+RECALL_TARGETS = ("frame", "residual")
 MEMORY_NORMS = ("none", "batch")
 NOISE_SCHEDULERS = ("DDPM", "DDIM")
 # History that stock `lerobot-train` fetches per end-to-end sample when `max_history_frames` is None: it builds
@@ -111,6 +112,9 @@ class MemoryPolicyConfig(PreTrainedConfig):
     # one frame the sample pushed (drawn at random), a small head must reconstruct that frame's embedding, so
     # the memory is trained to keep every pushed frame, not only what the current action needs.
     memory_recall_weight: float = 0.0
+    # What the recall head reconstructs: "frame" (the frame's embedding) or "residual" (what a time-only
+    # prior misses, at unit scale: the part of the frame that differs between episodes; see nn/recall.py).
+    memory_recall_target: str = "frame"
     # How the episodic memory is normalised before the denoiser reads it. "none": as the compressor outputs it
     # (the paper). "batch": BatchNorm of every memory token's features over the batch (running statistics at
     # inference), so the part of the memory that differs between episodes reaches the denoiser at unit scale
@@ -190,6 +194,7 @@ class MemoryPolicyConfig(PreTrainedConfig):
         _choice("memory_frame_choice", self.memory_frame_choice, MEMORY_FRAME_CHOICES)
         _choice("history_sampling", self.history_sampling, HISTORY_SAMPLINGS)
         _choice("on_long_episode", self.on_long_episode, LONG_EPISODE_MODES)
+        _choice("memory_recall_target", self.memory_recall_target, RECALL_TARGETS)
         _choice("memory_norm", self.memory_norm, MEMORY_NORMS)
         _choice("noise_scheduler_type", self.noise_scheduler_type, NOISE_SCHEDULERS)
         _choice("prediction_type", self.prediction_type, ("epsilon", "sample"))

@@ -69,7 +69,7 @@ class VpwemModel(nn.Module):
             else None
         )
         self.recall_head = (
-            MemoryRecallHead(config.dim_model, config.n_memory_tokens)
+            MemoryRecallHead(config.dim_model, config.n_memory_tokens, residual=config.memory_recall_target == "residual")
             if config.memory_recall_weight > 0 and config.use_episodic_memory
             else None
         )
