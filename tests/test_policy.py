@@ -297,7 +297,7 @@ def test_the_recall_loss_is_off_by_default_and_trains_the_compressor_when_on():
     assert not any("recall_head" in key for key in tiny_policy().state_dict())
     policy = tiny_policy(memory_recall_weight=1.0).train()
     loss, info = policy(train_batch(policy, batch_size=8))
-    assert info["recall_loss"] > 0 and float(loss) > info["loss"]  # the total adds the weighted recall error
+    assert info["recall_loss"] > 0 and loss.item() > info["loss"]  # the total adds the weighted recall error
     loss.backward()
     assert policy.model.recall_head.net[0].weight.grad.abs().sum() > 0
     assert policy.model.compressor.queries.grad.abs().sum() > 0
