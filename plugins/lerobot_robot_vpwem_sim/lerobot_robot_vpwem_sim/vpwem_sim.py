@@ -5,7 +5,7 @@ from lerobot.lerobot_types import RobotAction, RobotObservation
 from lerobot.robots.robot import Robot
 
 from lerobot_robot_vpwem_sim.config_vpwem_sim import VpwemSimConfig
-from lerobot_vpwem.deploy.sim_task import CAMERA, SCALAR_SUFFIX, SimTask
+from lerobot_vpwem.deploy.sim_task import CAMERA, SimTask
 
 
 class VpwemSim(Robot):
@@ -27,14 +27,14 @@ class VpwemSim(Robot):
 
     @property
     def observation_features(self) -> dict:
-        features: dict = {f"{n}{SCALAR_SUFFIX}": float for n in self.task.state_names}
+        features: dict = dict.fromkeys(self.task.state_keys, float)
         if self.task.image_shape is not None:
             features[CAMERA] = self.task.image_shape
         return features
 
     @property
     def action_features(self) -> dict:
-        return {f"{n}{SCALAR_SUFFIX}": float for n in self.task.action_names}
+        return dict.fromkeys(self.task.action_keys, float)
 
     @property
     def is_connected(self) -> bool:
@@ -55,18 +55,19 @@ class VpwemSim(Robot):
 
     def get_observation(self) -> RobotObservation:
         state, image = self.task.observe()
-        out: dict = {f"{n}{SCALAR_SUFFIX}": float(v) for n, v in zip(self.task.state_names, state, strict=True)}
+        out: dict = {k: float(v) for k, v in zip(self.task.state_keys, state, strict=True)}
         if image is not None:
             out[CAMERA] = image
         return out
 
     def send_action(self, action: RobotAction) -> RobotAction:
-        missing = [k for k in self.action_features if k not in action]
+        keys = self.task.action_keys
+        missing = [k for k in keys if k not in action]
         if missing:
-            raise ValueError(f"action is missing {missing}; vpwem_sim expects {list(self.action_features)}")
-        values = np.array([float(action[k]) for k in self.action_features], dtype=np.float32)
+            raise ValueError(f"action is missing {missing}; vpwem_sim expects {keys}")
+        values = np.array([float(action[k]) for k in keys], dtype=np.float32)
         self.task.act(values)
-        return {k: float(v) for k, v in zip(self.action_features, values, strict=True)}
+        return {k: float(v) for k, v in zip(keys, values, strict=True)}
 
     def disconnect(self) -> None:
         self.task.disconnect()

@@ -4,7 +4,7 @@ from lerobot.lerobot_types import RobotAction
 from lerobot.teleoperators.teleoperator import Teleoperator
 
 from lerobot_teleoperator_vpwem_expert.config_vpwem_expert import VpwemExpertConfig
-from lerobot_vpwem.deploy.sim_task import SCALAR_SUFFIX, SimTask, connected_task
+from lerobot_vpwem.deploy.sim_task import SimTask, connected_task
 from lerobot_vpwem.envs.experts import DEFAULT_NOISE, EXPERTS, NoisyExpert
 
 
@@ -29,7 +29,7 @@ class VpwemExpert(Teleoperator):
     @property
     def action_features(self) -> dict:
         """The connected robot's actions (a ``vpwem_sim`` robot must be connected: the expert has no task alone)."""
-        return {f"{n}{SCALAR_SUFFIX}": float for n in self._task.action_names}
+        return dict.fromkeys(self._task.action_keys, float)
 
     @property
     def feedback_features(self) -> dict:
@@ -63,7 +63,7 @@ class VpwemExpert(Teleoperator):
             self._expert = NoisyExpert(EXPERTS[env_type], noise, seed=self.config.seed + episode)
             self._episode = episode
         action = self._expert(task.env)
-        return {f"{n}{SCALAR_SUFFIX}": float(v) for n, v in zip(task.action_names, action, strict=True)}
+        return {k: float(v) for k, v in zip(task.action_keys, action, strict=True)}
 
     def send_feedback(self, feedback: dict) -> None:
         pass

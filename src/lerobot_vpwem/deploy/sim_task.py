@@ -100,6 +100,9 @@ class SimTask:
         self.clock = clock  # the control loops' clock (they time episodes with time.perf_counter)
         # Built here, not at connect(): LeRobot reads a robot's features before it connects it.
         self.env = gym.make(env.gym_id, disable_env_checker=True, **env.gym_kwargs)
+        # The names of the state entries / actions as robot features (LeRobot stacks the scalars in this order).
+        self.state_keys = [f"{n}{SCALAR_SUFFIX}" for n in self.state_names]
+        self.action_keys = [f"{n}{SCALAR_SUFFIX}" for n in self.action_names]
         self._connected = False
         self.episodes: list[EpisodeRecord] = []
         self._current: EpisodeRecord | None = None
@@ -196,7 +199,7 @@ class SimTask:
             raise RuntimeError("send_action before get_observation: the simulated task has no episode yet")
         if self._window_start is None:
             self._window_start = self._last_obs_time
-        self._check_tick_rate(now)
+        self._check_tick_rate()
         episode.latency_s.append(now - self._last_obs_time)
         if self._done:
             episode.held_ticks += 1
@@ -210,7 +213,7 @@ class SimTask:
             self._done = True
             episode.success = bool(info.get("is_success", False))
 
-    def _check_tick_rate(self, now: float) -> None:
+    def _check_tick_rate(self) -> None:
         """Refuse a loop faster than the task's fps: more ticks than the task has would share one window."""
         self._obs_times.append(self._last_obs_time)
         if len(self._obs_times) != RATE_CHECK_TICKS + 1:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -118,7 +118,7 @@ class VpwemModel(nn.Module):
 class EncodedHistory:
     """What a training batch's histories give the losses."""
 
-    working: Tensor | None  # (B, L, D) working memory
+    working: Tensor  # (B, L, D) working memory
     episodic: Tensor | None  # (B, M, D) episodic memory; None without episodic memory
     info: dict  # scalars to log
     recall: Tensor | None  # (B,) auxiliary recall error (memory_recall_weight > 0)
@@ -286,13 +286,14 @@ class VpwemPolicy(PreTrainedPolicy):
         history = self._encode_history(data)
         return history.working, history.episodic, history.info
 
-    def _compress(self, memory_frames: Tensor, frames: MemoryFrames) -> EncodedHistory:
-        """The episodic memory after a sample's pushes (B, K, D), and the recall error when that loss is on."""
+    def _compress(self, working: Tensor, memory_frames: Tensor, frames: MemoryFrames) -> EncodedHistory:
+        """The histories with the episodic memory after a sample's pushes (B, K, D), and the recall error when
+        that loss is on."""
         episodic = self.model.compressor(memory_frames, frames.timesteps, frames.valid, self.config.compressor_bptt_pushes)
         head = self.model.recall_head
         recall = head.loss(episodic, memory_frames, frames.timesteps, frames.valid) if head is not None else None
         info = {"memory_frames": frames.valid.sum(1).float().mean().item()}
-        return EncodedHistory(working=None, episodic=episodic, info=info, recall=recall)
+        return EncodedHistory(working=working, episodic=episodic, info=info, recall=recall)
 
     def _encode_history(self, data: TrainingBatch) -> EncodedHistory:
         if self.config.uses_embedding_store:
@@ -311,7 +312,7 @@ class VpwemPolicy(PreTrainedPolicy):
         # cached frames are detached anyway: no graph through the encoder
         with torch.no_grad(), record_function("vpwem.encode_memory_frames"):
             memory_frames = self._encode_memory_frames(history, frames.positions, frames.valid)
-        return replace(self._compress(memory_frames, frames), working=working)
+        return self._compress(working, memory_frames, frames)
 
     def _memory_schedule(self, current: Tensor, history_frames: int) -> MemoryFrames:
         """The frames each sample (episode frame index ``current`` (B,)) has pushed, within ``history_frames``
@@ -372,7 +373,7 @@ class VpwemPolicy(PreTrainedPolicy):
         frames = self._memory_schedule(current, history)
         memory_rows = (index - current)[:, None] + frames.timesteps  # (B, K) global indices
         memory_frames = store.gather(memory_rows) * frames.valid[..., None]  # (B, K, D)
-        return replace(self._compress(memory_frames, frames), working=working)
+        return self._compress(working, memory_frames, frames)
 
     def _check_store_against_batch(self, store: EmbeddingStore, frames: dict[str, Tensor], index: Tensor) -> None:
         """Once per run: the store must give the encoder's embedding of the batch's current frames (catches a
