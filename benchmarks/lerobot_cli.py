@@ -117,7 +117,13 @@ def lerobot_eval(
     )
     info = json.loads((out / "eval_info.json").read_text())
     successes = [bool(s) for task in info["per_task"] for s in task["metrics"]["successes"]]
-    return {"success": info["overall"]["pc_success"] / 100.0, "successes": successes, "eval_s": round(seconds, 1)}
+    max_rewards = [float(r) for task in info["per_task"] for r in task["metrics"]["max_rewards"]]
+    return {
+        "success": info["overall"]["pc_success"] / 100.0,
+        "successes": successes,
+        "max_rewards": max_rewards,  # per episode; staged envs (long_square) reward progress, the others success
+        "eval_s": round(seconds, 1),
+    }
 
 
 def mean_std(values: list[float]) -> tuple[float, float]:

@@ -57,7 +57,7 @@ BASE_FLAGS = (
 )
 
 
-def _history(frames: int, ratio: int = 5, sampling: str = "dense") -> tuple[str, ...]:
+def history_flags(frames: int, ratio: int = 5, sampling: str = "dense") -> tuple[str, ...]:
     """Memory-frame flags. ``dense`` + ``first``: training reads the whole history and pushes the first frame
     of every ``ratio``-frame segment, exactly the frames inference pushes (frame 0, the cue, among them)."""
     return (
@@ -74,19 +74,19 @@ def _gap_task(gap: int) -> Task:
         f"gap{gap}",
         "mikasa",
         {"cue_steps": 5, "empty_steps": gap},
-        _history(5 + gap + 20, sampling="strided"),
+        history_flags(5 + gap + 20, sampling="strided"),
     )
 
 
 TASKS = {
-    "stock": Task("stock", "mikasa", {}, _history(25)),
+    "stock": Task("stock", "mikasa", {}, history_flags(25)),
     **{f"gap{gap}": _gap_task(gap) for gap in (5, 30, 100, 300)},
-    "long": Task("long", "mikasa", {"task": "RememberColor3-Long-VLA-v0"}, _history(600, ratio=10, sampling="strided")),
+    "long": Task("long", "mikasa", {"task": "RememberColor3-Long-VLA-v0"}, history_flags(600, ratio=10, sampling="strided")),
     "rgb": Task(
         "rgb",
         "mikasa",
         {"obs_type": "pixels_agent_pos", "observation_height": 64, "observation_width": 64},
-        _history(25),
+        history_flags(25),
     ),
 }
 

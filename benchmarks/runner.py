@@ -81,6 +81,7 @@ class Budget:
     seeds: tuple[int, ...]
     eval_episodes: int
     flags: tuple[str, ...] = ()  # policy flags for every run of this budget, after the variant's
+    env: dict = field(default_factory=dict)  # env knobs for this budget's data and evals, over the task's
 
 
 def parse_args(
@@ -136,7 +137,7 @@ def run(
     results_path = out / "results.json"
     results = json.loads(results_path.read_text()) if results_path.exists() else {"runs": [], "datasets": {}}
     done = {(r["task"], r["variant"], r["seed"], r["steps"]) for r in results["runs"]}
-    selected = [tasks[name] for name in args.tasks.split(",")]
+    selected = [replace(tasks[name], env={**tasks[name].env, **budget.env}) for name in args.tasks.split(",")]
     wanted = set(args.variants.split(",")) if args.variants else None
     known = {variant.name for task in selected for variant in variants[task.name]}
     if wanted is not None and wanted - known:
@@ -189,6 +190,7 @@ def run(
                 "batch_size": budget.batch_size,
                 "success": evaluation["success"],
                 "eval_episodes": len(evaluation["successes"]),
+                "max_reward_mean": round(mean_std(evaluation["max_rewards"])[0], 4),
                 "train_s": round(train_s, 1),
                 "eval_s": evaluation["eval_s"],
                 "trainer": args.trainer,

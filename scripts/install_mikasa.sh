@@ -28,25 +28,12 @@ log() { echo "[install_mikasa] $*" >&2; }
 
 [ -x "$PY" ] || { log "no python at $PY (run scripts/setup.sh first, or pass the venv as \$1)"; exit 1; }
 
-dist_version() {  # installed version of a distribution in the venv, or nothing
-  "$PY" - "$1" <<'EOF' 2>/dev/null || true
-import sys
-from importlib.metadata import PackageNotFoundError, version
-try:
-    print(version(sys.argv[1]))
-except PackageNotFoundError:
-    pass
-EOF
-}
+. "$(dirname "$0")/lib/venv.sh"
 
 # --- 1. Python packages -------------------------------------------------------------------------------
 if [ "$(dist_version mani-skill)" != "$MANI_SKILL_VERSION" ]; then
-  # sapien requires `opencv-python`, which installs the same `cv2` package as lerobot's
-  # `opencv-python-headless`; unpinned it resolves to 5.x and shadows the headless 4.13 (`import cv2`
-  # then gives 5.x). Pin it to the headless version so both dists hold identical cv2 files.
-  HEADLESS="$(dist_version opencv-python-headless)"
-  OPENCV_PIN="opencv-python<4.14"
-  [ -n "$HEADLESS" ] && OPENCV_PIN="opencv-python==$HEADLESS"
+  # sapien requires `opencv-python`; unpinned it resolves to 5.x and shadows the headless 4.13.
+  OPENCV_PIN="$(opencv_pin)"
   REPORT="$(mktemp)"
   trap 'rm -f "$REPORT"' EXIT
   log "resolving mani-skill==$MANI_SKILL_VERSION ($OPENCV_PIN) with a dry run"
@@ -71,15 +58,7 @@ EOF
   "$PY" -m pip install -q "mani-skill==$MANI_SKILL_VERSION" "$OPENCV_PIN"
 fi
 
-# One OpenCV wheel: `opencv-python` (pulled in by sapien) and lerobot's `opencv-python-headless` write the
-# same `cv2` files, and uninstalling either later would delete the other's. Keep the headless one (the
-# simulators only need cv2's array functions); pip then notes sapien's unmet `opencv-python` requirement.
-if [ -n "$(dist_version opencv-python)" ]; then
-  HEADLESS="$(dist_version opencv-python-headless)"
-  log "keeping one OpenCV wheel: removing opencv-python, reinstalling opencv-python-headless${HEADLESS:+==$HEADLESS}"
-  "$PY" -m pip uninstall -q -y opencv-python
-  "$PY" -m pip install -q --force-reinstall --no-deps "opencv-python-headless${HEADLESS:+==$HEADLESS}"
-fi
+keep_headless_opencv
 
 if [ "$(dist_version mikasa-robo-suite)" != "$MIKASA_VERSION" ]; then
   # --no-deps --ignore-requires-python: mikasa-robo-suite 1.0.0 declares Requires-Python <3.12 and pins

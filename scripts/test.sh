@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Set up (or reuse) the venv and the MIKASA/Vulkan extras, then run the whole test suite offline.
+# Set up (or reuse) the venv and the MIKASA/Vulkan and robosuite extras, then run the whole test suite offline.
 # Extra args go to pytest.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -8,6 +8,10 @@ PY="$(bash scripts/setup.sh | tail -n 1)"
 # mirror), those tests skip with the reason; everything else still runs.
 if ! bash scripts/install_mikasa.sh "$(dirname "$(dirname "$PY")")"; then
   echo "WARNING: scripts/install_mikasa.sh failed; the MIKASA tests will be skipped." >&2
+fi
+# robosuite (the long_square env): without it those tests skip with the reason.
+if ! bash scripts/install_robosuite.sh "$(dirname "$(dirname "$PY")")"; then
+  echo "WARNING: scripts/install_robosuite.sh failed; the robosuite tests will be skipped." >&2
 fi
 export HF_HUB_OFFLINE=1 WANDB_MODE=disabled
 exec "$PY" -m pytest tests -q "$@"

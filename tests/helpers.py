@@ -109,14 +109,21 @@ TINY_TRANSFORMER_DENOISER = ["--policy.denoiser_layers=1", "--policy.denoiser_he
 
 
 def cli_train(
-    tmp_path: Path, dataset: Path, out: str, *extra: str, policy_type: str = "vpwem", extra_env: dict | None = None
+    tmp_path: Path,
+    dataset: Path,
+    out: str,
+    *extra: str,
+    policy_type: str = "vpwem",
+    extra_env: dict | None = None,
+    repo_id: str = "local/cue_recall",
 ) -> Path:
-    """4 steps of lerobot-train on a local cue_recall dataset, checkpoints at steps 2 and 4. Returns the output dir."""
+    """4 steps of lerobot-train on a local dataset (cue_recall by default), checkpoints at steps 2 and 4.
+    Returns the output dir."""
     run_cli(
         [
             str(BIN / "lerobot-train"),
             f"--policy.type={policy_type}",
-            "--dataset.repo_id=local/cue_recall",
+            f"--dataset.repo_id={repo_id}",
             f"--dataset.root={dataset}",
             f"--output_dir={tmp_path / out}",
             "--steps=4",
@@ -134,13 +141,13 @@ def cli_train(
     return tmp_path / out
 
 
-def cli_eval(tmp_path: Path, checkpoint: Path, *extra: str) -> dict:
-    """lerobot-eval of a checkpoint on cue_recall (CPU, batches of 2). Returns eval_info.json."""
+def cli_eval(tmp_path: Path, checkpoint: Path, *extra: str, env_type: str = "cue_recall") -> dict:
+    """lerobot-eval of a checkpoint on an env (cue_recall by default; CPU, batches of 2). Returns eval_info.json."""
     run_cli(
         [
             str(BIN / "lerobot-eval"),
             f"--policy.path={checkpoint}",
-            "--env.type=cue_recall",
+            f"--env.type={env_type}",
             "--eval.batch_size=2",
             "--policy.device=cpu",
             f"--output_dir={tmp_path / 'eval'}",
@@ -184,6 +191,23 @@ def mikasa_skip_reason() -> str | None:
     error = vulkan_device_error()
     if error:
         return f"SAPIEN finds no Vulkan device ({error}): run `sudo bash scripts/install_mikasa.sh`"
+    return None
+
+
+def robosuite_skip_reason(pixels: bool = False) -> str | None:
+    """Why the robosuite (long_square) tests cannot run here (None when they can): robosuite missing, or with
+    ``pixels`` no MuJoCo offscreen rendering (EGL / OSMesa)."""
+    if importlib.util.find_spec("robosuite") is None:
+        return "robosuite not installed: run `bash scripts/install_robosuite.sh` (pip install -e '.[robosuite]')"
+    if pixels:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        import mujoco
+
+        try:
+            renderer = mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 8, 8)
+        except Exception as error:  # noqa: BLE001 - any GL failure means no rendering here
+            return f"MuJoCo cannot render offscreen with MUJOCO_GL={os.environ['MUJOCO_GL']}: {error}"
+        renderer.close()
     return None
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import mikasa_skip_reason, tiny_config
+from helpers import mikasa_skip_reason, robosuite_skip_reason, tiny_config
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.policies.factory import make_pre_post_processors
 
@@ -17,6 +17,7 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 
 import baselines  # noqa: E402
 import baselines_cue_recall  # noqa: E402
+import long_square  # noqa: E402
 import memory_probe  # noqa: E402
 import mikasa_memory  # noqa: E402
 import runner  # noqa: E402
@@ -103,6 +104,19 @@ def test_baselines_benchmark_trains_lerobot_diffusion_and_long_context_dp_on_the
     runs = json.loads((tmp_path / "results.json").read_text())["runs"]
     assert {r["policy_type"] for r in runs} == {"diffusion", "vpwem"}
     assert len({r["dataset"] for r in runs}) == 1
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(robosuite_skip_reason() is not None, reason=str(robosuite_skip_reason()))
+def test_long_square_benchmark_runs_end_to_end_on_short_episodes(tmp_path):
+    assert [v.name for v in long_square.VARIANTS["lhsq"]] == ["DP-VPWEM", "DP (memory off)", "DP-PTP (L=8)"]
+    summary = _benchmark("long_square.py", tmp_path, "--variants", "DP-PTP (L=8)")
+    assert [r["variant"] for r in summary["rows"]] == ["DP-PTP (L=8)"]
+    (run,) = json.loads((tmp_path / "results.json").read_text())["runs"]
+    assert run["trainer"] == "lerobot-vpwem-train" and "--policy.ptp_num_samples=4" in run["flags"]
+    assert "--policy.n_action_steps=8" in run["flags"] and "--policy.n_action_steps=2" not in run["flags"]
+    (dataset,) = json.loads((tmp_path / "results.json").read_text())["datasets"].values()
+    assert dataset["episodes"] == 2 and dataset["expert_success"] == 0.0  # 30-step smoke episodes: too short
 
 
 @pytest.mark.slow

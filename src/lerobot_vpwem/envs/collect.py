@@ -54,13 +54,26 @@ def dataset_features(cfg: EnvConfig, env: gym.Env, video: bool) -> dict[str, dic
             "shape": tuple(cfg.features["environment_state"].shape),
             "names": list(e.env_state_names),
         }
-    if "pixels" in cfg.features:
-        features[cfg.features_map["pixels"]] = {
-            "dtype": "video" if video else "image",
-            "shape": tuple(cfg.features["pixels"].shape),
-            "names": ["height", "width", "channels"],
-        }
+    # One camera ("pixels") or several ("pixels/<camera>", as env obs {"pixels": {camera: image}}).
+    for key, feature in cfg.features.items():
+        if key == "pixels" or key.startswith("pixels/"):
+            features[cfg.features_map[key]] = {
+                "dtype": "video" if video else "image",
+                "shape": tuple(feature.shape),
+                "names": ["height", "width", "channels"],
+            }
     return features
+
+
+def flat_observation(obs: dict) -> dict:
+    """``{"pixels": {camera: image}}`` -> ``{"pixels/<camera>": image}``, the keys of ``EnvConfig.features_map``."""
+    flat = {}
+    for key, value in obs.items():
+        if isinstance(value, dict):
+            flat.update({f"{key}/{name}": item for name, item in value.items()})
+        else:
+            flat[key] = value
+    return flat
 
 
 def collect_dataset(
@@ -110,7 +123,7 @@ def collect_dataset(
             done = False
             while not done:
                 action = expert(gym_env)
-                frame = {cfg.features_map[key]: value for key, value in obs.items()}
+                frame = {cfg.features_map[key]: value for key, value in flat_observation(obs).items()}
                 dataset.add_frame({**frame, ACTION: action, "task": task})
                 obs, _, terminated, truncated, info = gym_env.step(action)
                 done = terminated or truncated

@@ -1,4 +1,5 @@
-"""LeRobot ``EnvConfig`` types for the bundled memory tasks (``--env.type=cue_recall|reacher_memory|mikasa``).
+"""LeRobot ``EnvConfig`` types for the bundled memory tasks
+(``--env.type=cue_recall|reacher_memory|mikasa|long_square``).
 
 LeRobot builds the env as ``gym.make(f"gym_{type}/{task}", **gym_kwargs)``, so every task knob is a
 config field forwarded through ``gym_kwargs``; ``features`` are derived from the knobs in
@@ -11,9 +12,9 @@ from dataclasses import dataclass, field, fields
 
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
-from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGE, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGE, OBS_IMAGES, OBS_STATE
 
-from lerobot_vpwem.envs import cue_recall, mikasa, reacher_memory
+from lerobot_vpwem.envs import cue_recall, long_square, mikasa, reacher_memory
 from lerobot_vpwem.envs.task_args import check_obs_type
 
 
@@ -139,3 +140,44 @@ class MikasaEnv(_TaskKnobsEnv):
     @property
     def gym_kwargs(self) -> dict:
         return {"task": self.task, **super().gym_kwargs}
+
+
+def _long_square_features_map() -> dict[str, str]:
+    cameras = {f"pixels/{key}": f"{OBS_IMAGES}.{key}" for key in map(long_square.camera_key, long_square.CAMERAS)}
+    return {ACTION: ACTION, "agent_pos": OBS_STATE, "environment_state": OBS_ENV_STATE, **cameras}
+
+
+@EnvConfig.register_subclass("long_square")
+@dataclass
+class LongSquareEnv(_TaskKnobsEnv):
+    """Long-horizon Square on robosuite 1.5.1 (Panda, NutAssemblySquare); see ``envs/long_square.py``.
+
+    ``agent_pos`` mode gives proprio (``observation.state``) and the nut's pose
+    (``observation.environment_state``); ``pixels_agent_pos`` gives the ``agentview`` and ``eye_in_hand``
+    cameras (``observation.images.<camera>``) and proprio. Needs ``pip install -e ".[robosuite]"``.
+    """
+
+    task: str | None = "LongHorizonSquare-v0"
+    fps: int = long_square.FPS
+    episode_length: int = long_square.EPISODE_LENGTH
+    obs_type: str = "agent_pos"
+    render_mode: str = "rgb_array"
+    observation_height: int = 84
+    observation_width: int = 84
+    features_map: dict[str, str] = field(default_factory=_long_square_features_map)
+
+    def __post_init__(self):
+        check_obs_type(self.obs_type)
+        self.features = {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(len(long_square.ACTION_NAMES),)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(len(long_square.PROPRIO_NAMES),)),
+        }
+        if self.obs_type == "agent_pos":
+            self.features["environment_state"] = PolicyFeature(
+                type=FeatureType.ENV, shape=(len(long_square.ENV_STATE_NAMES),)
+            )
+        else:
+            image = (self.observation_height, self.observation_width, 3)
+            for camera in long_square.CAMERAS:
+                key = f"pixels/{long_square.camera_key(camera)}"
+                self.features[key] = PolicyFeature(type=FeatureType.VISUAL, shape=image)

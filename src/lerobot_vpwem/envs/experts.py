@@ -12,6 +12,7 @@ import gymnasium as gym
 import numpy as np
 
 from lerobot_vpwem.envs.cue_recall import cue_recall_expert
+from lerobot_vpwem.envs.long_square_expert import long_square_expert
 from lerobot_vpwem.envs.mikasa_expert import mikasa_expert
 from lerobot_vpwem.envs.reacher_expert import reacher_memory_expert
 
@@ -21,9 +22,10 @@ EXPERTS: dict[str, Expert] = {
     "cue_recall": cue_recall_expert,
     "reacher_memory": reacher_memory_expert,
     "mikasa": mikasa_expert,
+    "long_square": long_square_expert,
 }
 # CueRecall is judged on a single final position, so it is collected clean by default.
-DEFAULT_NOISE: dict[str, float] = {"cue_recall": 0.0, "reacher_memory": 0.1, "mikasa": 0.1}
+DEFAULT_NOISE: dict[str, float] = {"cue_recall": 0.0, "reacher_memory": 0.1, "mikasa": 0.1, "long_square": 0.1}
 
 
 class NoisyExpert:
