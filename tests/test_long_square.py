@@ -151,6 +151,17 @@ def test_lerobot_builds_the_env_from_its_config():
     vec.close()
 
 
+def test_the_simulated_robot_takes_the_state_mode_and_refuses_two_cameras():
+    from lerobot_vpwem.deploy.sim_task import SimTask
+
+    task = SimTask(LongSquareEnv(), seed=3)
+    assert task.state_keys == [f"{name}.pos" for name in PROPRIO_NAMES + ENV_STATE_NAMES]
+    assert len(task.action_keys) == 7 and task.image_shape is None
+    task.env.close()
+    with pytest.raises(ValueError, match="obs_type=agent_pos"):
+        SimTask(LongSquareEnv(obs_type="pixels_agent_pos"))
+
+
 # --- slow: expert rate, memory probe, pixels, collection, CLI --------------------------------------------
 
 

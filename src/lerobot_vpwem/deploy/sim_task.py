@@ -34,7 +34,7 @@ import gymnasium as gym
 import numpy as np
 from lerobot.envs.configs import EnvConfig
 
-from lerobot_vpwem.envs import CueRecallEnv, MikasaEnv, ReacherMemoryEnv
+from lerobot_vpwem.envs import CueRecallEnv, LongSquareEnv, MikasaEnv, ReacherMemoryEnv
 
 # Scalar robot features must end in ".pos" or ".vel": lerobot-rollout keeps no other scalar.
 SCALAR_SUFFIX = ".pos"
@@ -52,7 +52,7 @@ class SimTaskEnv(draccus.ChoiceRegistry):
     ``gym_manipulator``, whose ``robot`` field would nest a robot config inside the robot config."""
 
 
-for _env in (CueRecallEnv, ReacherMemoryEnv, MikasaEnv):
+for _env in (CueRecallEnv, ReacherMemoryEnv, MikasaEnv, LongSquareEnv):
     SimTaskEnv.register_subclass(EnvConfig.get_choice_name(_env), _env)
 
 
@@ -85,6 +85,12 @@ class SimTask:
 
     def __init__(self, env: EnvConfig, seed: int = 0, episode_time_s: float | None = None,
                  log_path: Path | None = None, name: str = "default", clock: Callable[[], float] = time.perf_counter):
+        cameras = [key for key in env.features if key.startswith("pixels/")]
+        if cameras:
+            raise ValueError(
+                f"the simulated robot has one camera, --robot.env.type={env.type} in this mode has {len(cameras)} "
+                f"({', '.join(cameras)}): use --robot.env.obs_type=agent_pos"
+            )
         self.env_config = env
         self.fps = float(env.fps)
         self.episode_length = int(env.episode_length)

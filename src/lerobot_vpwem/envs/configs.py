@@ -23,15 +23,24 @@ def _features_map() -> dict[str, str]:
 
 
 def _features(
-    state_dim: int, action_dim: int, obs_type: str, height: int, width: int
+    state_dim: int,
+    action_dim: int,
+    obs_type: str,
+    height: int,
+    width: int,
+    env_state_dim: int | None = None,
+    cameras: tuple[str, ...] = ("pixels",),
 ) -> dict[str, PolicyFeature]:
-    """Env-side features; VISUAL shapes are HWC as LeRobot expects from envs."""
+    """Env-side features; VISUAL shapes are HWC as LeRobot expects from envs. State mode adds
+    ``environment_state`` when the task has one; pixel mode adds one VISUAL feature per camera key."""
     features = {
         ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,)),
         "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(state_dim,)),
     }
     if obs_type == "pixels_agent_pos":
-        features["pixels"] = PolicyFeature(type=FeatureType.VISUAL, shape=(height, width, 3))
+        features.update({key: PolicyFeature(type=FeatureType.VISUAL, shape=(height, width, 3)) for key in cameras})
+    elif env_state_dim is not None:
+        features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(env_state_dim,))
     return features
 
 
@@ -131,11 +140,8 @@ class MikasaEnv(_TaskKnobsEnv):
             self.obs_type,
             self.observation_height,
             self.observation_width,
+            env_state_dim=len(mikasa.env_state_names(n_colours)),
         )
-        if self.obs_type == "agent_pos":
-            self.features["environment_state"] = PolicyFeature(
-                type=FeatureType.ENV, shape=(len(mikasa.env_state_names(n_colours)),)
-            )
 
     @property
     def gym_kwargs(self) -> dict:
@@ -168,16 +174,12 @@ class LongSquareEnv(_TaskKnobsEnv):
 
     def __post_init__(self):
         check_obs_type(self.obs_type)
-        self.features = {
-            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(len(long_square.ACTION_NAMES),)),
-            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(len(long_square.PROPRIO_NAMES),)),
-        }
-        if self.obs_type == "agent_pos":
-            self.features["environment_state"] = PolicyFeature(
-                type=FeatureType.ENV, shape=(len(long_square.ENV_STATE_NAMES),)
-            )
-        else:
-            image = (self.observation_height, self.observation_width, 3)
-            for camera in long_square.CAMERAS:
-                key = f"pixels/{long_square.camera_key(camera)}"
-                self.features[key] = PolicyFeature(type=FeatureType.VISUAL, shape=image)
+        self.features = _features(
+            len(long_square.PROPRIO_NAMES),
+            len(long_square.ACTION_NAMES),
+            self.obs_type,
+            self.observation_height,
+            self.observation_width,
+            env_state_dim=len(long_square.ENV_STATE_NAMES),
+            cameras=tuple(f"pixels/{long_square.camera_key(c)}" for c in long_square.CAMERAS),
+        )
