@@ -3,6 +3,8 @@
 Tasks (non-privileged state observation unless noted; see ``lerobot_vpwem/envs/mikasa.py``):
 
 * ``stock``: ``RememberColor3-VLA-v0`` (cue 1-5 steps, gap 1-5, 25 steps).
+* ``stock_cue_visible``: ``stock`` with the cued colour (one-hot) in every observation: the Markovian upper
+  bound of the same policy, data and budget.
 * ``gap30`` / ``gap100`` / ``gap300`` (and ``gap5``): cue 5 steps, then a fixed cue-to-choice delay, then 20
   steps to reach the cube: the delay sweep.
 * ``long``: ``RememberColor3-Long-VLA-v0`` (cue 10-100, gap 50-450, 600 steps).
@@ -80,6 +82,9 @@ def _gap_task(gap: int) -> Task:
 
 TASKS = {
     "stock": Task("stock", "mikasa", {}, history_flags(25)),
+    # The Markovian upper bound: the same task with the cued colour in every observation. Until the
+    # memory-off DP solves this, a low score on `stock` says the control setup or budget fails, not memory.
+    "stock_cue_visible": Task("stock_cue_visible", "mikasa", {"cue_visible": True}, history_flags(25)),
     **{f"gap{gap}": _gap_task(gap) for gap in (5, 30, 100, 300)},
     "long": Task("long", "mikasa", {"task": "RememberColor3-Long-VLA-v0"}, history_flags(600, ratio=10, sampling="strided")),
     "rgb": Task(

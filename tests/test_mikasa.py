@@ -162,6 +162,16 @@ def test_post_cue_observations_do_not_depend_on_the_answer(env):
                         assert not same  # the cue itself is visible
 
 
+def test_cue_visible_shows_the_cued_colour_at_every_step():
+    env = MikasaRememberColor(cue_visible=True)
+    for target in (0, 2):
+        observations, _ = rollout(env, blind_random_policy(0), seed=3, options={"target": target})
+        for obs in observations:
+            np.testing.assert_array_equal(obs["environment_state"][-3:], np.eye(3)[target])
+    assert env.env_state_names[-3:] == ["cue_0", "cue_1", "cue_2"]
+    env.close()
+
+
 def test_privileged_oracle_never_reaches_the_observation(env):
     obs, _ = env.reset(seed=0)
     assert set(obs) == {"agent_pos", "environment_state"}  # no oracle_info / goal_pose keys

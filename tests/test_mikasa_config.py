@@ -29,6 +29,13 @@ def test_config_features_and_gym_kwargs():
     assert MikasaEnv(task="RememberColor9-VLA-v0").features["environment_state"].shape == (36,)
 
 
+def test_cue_visible_upper_bound_adds_the_one_hot_cue_in_state_mode_only():
+    cfg = MikasaEnv(cue_visible=True)
+    assert cfg.features["environment_state"].shape == (15,) and cfg.gym_kwargs["cue_visible"] is True
+    with pytest.raises(ValueError, match="obs_type='agent_pos'"):
+        MikasaEnv(cue_visible=True, obs_type="pixels_agent_pos")
+
+
 def test_phase_lengths():
     assert MikasaEnv(task="RememberColor3-Long-VLA-v0").episode_length == 600
     assert resolve_phases("RememberColor3-VLA-v0") == ((1, 5), (1, 5), 25)

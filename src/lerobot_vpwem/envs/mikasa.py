@@ -26,6 +26,8 @@ Observation (``obs_type``):
   "not parked at z = 1000", so hidden cubes read as zero. During the cue only the cued cube is visible
   (at the centre), during the gap none, afterwards all: after the cue no observation depends on the
   answer. MIKASA's own ``state`` mode appends ``oracle_info`` (the answer) and is never used here.
+  ``cue_visible=True`` (the Markovian upper bound of a memory benchmark) appends the cued colour as a
+  one-hot (``cue_k``) to every observation.
 * ``pixels_agent_pos``: ``pixels`` = RGB of the base camera (HWC uint8) and the same proprio ``agent_pos``.
 
 ``info["is_success"]`` uses a strict rule (MIKASA's own, below, also counts an arm that rested on the cued
@@ -98,8 +100,14 @@ def parse_task(task: str) -> tuple[int, bool]:
     raise ValueError(f"unsupported MIKASA task {task!r}; expected one of {TASKS}")
 
 
-def env_state_names(n_colours: int) -> list[str]:
-    return [f"cube{k}_{f}" for k in range(n_colours) for f in ("x", "y", "z", "visible")]
+def env_state_names(n_colours: int, cue_visible: bool = False) -> list[str]:
+    cubes = [f"cube{k}_{f}" for k in range(n_colours) for f in ("x", "y", "z", "visible")]
+    return cubes + ([f"cue_{k}" for k in range(n_colours)] if cue_visible else [])
+
+
+def check_cue_visible(cue_visible: bool, obs_type: str) -> None:
+    if cue_visible and obs_type != "agent_pos":
+        raise ValueError("cue_visible (the Markovian upper bound) adds state features: use obs_type='agent_pos'")
 
 
 def resolve_phases(
@@ -194,9 +202,12 @@ class MikasaRememberColor(gym.Env):
         render_mode: str | None = "rgb_array",
         observation_height: int = 128,
         observation_width: int = 128,
+        cue_visible: bool = False,
     ):
         check_obs_type(obs_type)
+        check_cue_visible(cue_visible, obs_type)
         self.n_colours, _ = parse_task(task)
+        self.cue_visible = cue_visible
         self.cue_range, self.empty_range, self.episode_length = resolve_phases(
             task, cue_steps, empty_steps, episode_length
         )
@@ -204,7 +215,7 @@ class MikasaRememberColor(gym.Env):
         self.render_mode = render_mode
         self.task = task
         self.state_names = list(PROPRIO_NAMES)
-        self.env_state_names = env_state_names(self.n_colours)
+        self.env_state_names = env_state_names(self.n_colours, cue_visible)
         self.action_names = list(ACTION_NAMES)
 
         from lerobot_vpwem.envs.vulkan import configure_vulkan
@@ -330,8 +341,10 @@ class MikasaRememberColor(gym.Env):
         if self.obs_type == "agent_pos":
             cubes = self.cube_positions()
             visible = (cubes[:, 2] < HIDDEN_Z).astype(np.float32)[:, None]
-            obs["environment_state"] = np.concatenate([cubes * visible, visible], axis=1).reshape(-1)
-            obs["environment_state"] = obs["environment_state"].astype(np.float32)
+            state = [np.concatenate([cubes * visible, visible], axis=1).reshape(-1)]
+            if self.cue_visible:  # the upper bound: the cued colour, one-hot, at every step
+                state.append(np.eye(self.n_colours)[self.target_index])
+            obs["environment_state"] = np.concatenate(state).astype(np.float32)
         else:
             rgb = ms_obs["sensor_data"]["base_camera"]["rgb"][0]
             obs["pixels"] = np.ascontiguousarray(rgb.cpu().numpy().astype(np.uint8))
