@@ -180,6 +180,7 @@ class LongHorizonSquare(gym.Env):
         self.target_peg = FIRST_PEG
         self.expert_state = None  # scratch space of the scripted expert, cleared at every reset
         self._renderer = None
+        self._render_option = None
 
     # Privileged state, read by the scripted expert and tests.
     @property
@@ -320,14 +321,16 @@ class LongHorizonSquare(gym.Env):
 
     def render(self):
         """The agentview camera (for LeRobot's eval videos, rendered every step of the first batch), from a
-        MuJoCo renderer made on first use, without reflections, shadows and skybox (~4x faster on llvmpipe)."""
+        MuJoCo renderer made on first use, without reflections, shadows and skybox (cheaper on llvmpipe)."""
         if self.render_mode != "rgb_array":
             return None
         import mujoco
 
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.sim.model._model, self.observation_height, self.observation_width)
-        self._renderer.update_scene(self.sim.data._data, camera=CAMERAS[0])
+            self._render_option = mujoco.MjvOption()
+            self._render_option.geomgroup[0] = 0  # collision geoms: robosuite shows only the visual ones
+        self._renderer.update_scene(self.sim.data._data, camera=CAMERAS[0], scene_option=self._render_option)
         for flag in (mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_SKYBOX):
             self._renderer.scene.flags[flag] = 0
         return self._renderer.render()
