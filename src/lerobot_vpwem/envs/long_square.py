@@ -81,7 +81,7 @@ PROPRIO_NAMES = (
 ENV_STATE_NAMES = ["nut_x", "nut_y", "nut_z"] + [f"nut_rot_{i}" for i in range(6)]
 ACTION_NAMES = ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]
 
-# Steps of the task (``LongHorizonSquare.stage``): the peg each one wants the nut on (None: off pegs).
+# The task's steps in order (``LongHorizonSquare.stage`` indexes them; "done" is success).
 STAGES = ("first_peg", "home", "lift", "target_peg", "done")
 
 
