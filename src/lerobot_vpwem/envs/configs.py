@@ -150,8 +150,12 @@ class MikasaEnv(_TaskKnobsEnv):
         return {"task": self.task, **super().gym_kwargs}
 
 
+# The env's {"pixels": {camera: image}} observation, flattened as LeRobot's features name it.
+_LONG_SQUARE_PIXEL_KEYS = tuple(f"pixels/{long_square.camera_key(c)}" for c in long_square.CAMERAS)
+
+
 def _long_square_features_map() -> dict[str, str]:
-    cameras = {f"pixels/{key}": f"{OBS_IMAGES}.{key}" for key in map(long_square.camera_key, long_square.CAMERAS)}
+    cameras = {key: f"{OBS_IMAGES}.{key.removeprefix('pixels/')}" for key in _LONG_SQUARE_PIXEL_KEYS}
     return {ACTION: ACTION, "agent_pos": OBS_STATE, "environment_state": OBS_ENV_STATE, **cameras}
 
 
@@ -183,5 +187,5 @@ class LongSquareEnv(_TaskKnobsEnv):
             self.observation_height,
             self.observation_width,
             env_state_dim=len(long_square.ENV_STATE_NAMES),
-            cameras=tuple(f"pixels/{long_square.camera_key(c)}" for c in long_square.CAMERAS),
+            cameras=_LONG_SQUARE_PIXEL_KEYS,
         )

@@ -328,11 +328,12 @@ class LongHorizonSquare(gym.Env):
 
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.sim.model._model, self.observation_height, self.observation_width)
+            # Scene flags persist across update_scene calls: set once.
+            for flag in (mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_SKYBOX):
+                self._renderer.scene.flags[flag] = 0
             self._render_option = mujoco.MjvOption()
             self._render_option.geomgroup[0] = 0  # collision geoms: robosuite shows only the visual ones
         self._renderer.update_scene(self.sim.data._data, camera=CAMERAS[0], scene_option=self._render_option)
-        for flag in (mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_SKYBOX):
-            self._renderer.scene.flags[flag] = 0
         return self._renderer.render()
 
     def close(self):
