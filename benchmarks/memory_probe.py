@@ -28,10 +28,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.utils import preprocess_observation
-from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from baselines_cue_recall import TASK
+from checkpoints import load_policy
 from torch import Tensor
 
 from lerobot_vpwem.envs.cue_recall import CueRecall, cue_recall_expert
@@ -54,14 +53,11 @@ def separation(features: Tensor, labels: Tensor) -> tuple[float, float]:
     return float((predicted == labels).double().mean()), float(shift)
 
 
-def load_policy(path: Path):
+def load_memory_policy(path: Path):
     """Any VPWEM-family checkpoint written by lerobot-train, with its pre/post-processors."""
-    config = PreTrainedConfig.from_pretrained(path)
-    if not getattr(config, "use_episodic_memory", False):
-        raise SystemExit(f"{path} is a {config.type!r} policy without episodic memory: there is nothing to probe.")
-    policy = get_policy_class(config.type).from_pretrained(path)
-    preprocessor, postprocessor = make_pre_post_processors(config, pretrained_path=str(path))
-    policy.eval()
+    policy, preprocessor, postprocessor = load_policy(path)
+    if not getattr(policy.config, "use_episodic_memory", False):
+        raise SystemExit(f"{path} is a {policy.config.type!r} policy without episodic memory: there is nothing to probe.")
     return policy, preprocessor, postprocessor
 
 
@@ -116,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("outputs/memory_probe"))
     args = parser.parse_args(argv)
     env_kwargs = {name: getattr(args, name) for name in TASK.env}
-    policy, preprocessor, postprocessor = load_policy(args.policy_path)
+    policy, preprocessor, postprocessor = load_memory_policy(args.policy_path)
     result = probe(
         policy, preprocessor, postprocessor, env_kwargs, args.episodes_per_target, args.every, args.hold_still, args.seed
     )

@@ -12,7 +12,8 @@ Tasks (non-privileged state observation unless noted; see ``lerobot_vpwem/envs/m
 
 Variants: ``DP-VPWEM`` (recurrent summary cache, the default), ``DP-VPWEM (input cache)`` (the reference
 code's finite receptive field, on the long-delay tasks) and ``DP (memory off)``, all with the same denoiser,
-size, data and step budget. Every run is ``lerobot-train`` then ``lerobot-eval`` on env seeds disjoint from
+size, data and step budget. Every run is ``lerobot-vpwem-train`` (the same losses as ``lerobot-train``, ~3x
+faster here; ``--trainer`` picks another) then ``lerobot-eval`` on env seeds disjoint from
 the demos'. Success is the strict rule (``info["is_success"]``): the arm ends at rest on the cued cube and
 never rested on another; chance is 1/3.
 
@@ -37,22 +38,27 @@ BUDGETS = {
     "smoke": Budget(
         episodes=3, steps=4, batch_size=4, seeds=(1,), eval_episodes=2, flags=("--policy.num_train_timesteps=10",)
     ),
-    # Sized for 2 CPU cores: one seed of one stock-task variant trains in ~10-15 min.
-    "quick": Budget(episodes=100, steps=2000, batch_size=64, seeds=(1, 2, 3), eval_episodes=50),
-    "full": Budget(episodes=200, steps=20000, batch_size=64, seeds=(1, 2, 3), eval_episodes=100),
+    # Sized for 2 CPU cores (a memory-off run trains in ~10 min with lerobot-vpwem-train). Measured on the
+    # Markovian upper bound (memory-off DP, seed 1, 30 episodes, replanning every step): 100 demos x 2000
+    # steps 0.47, 100 x 6000 0.83, 500 x 6000 0.90. Collecting demos is cheap (~0.8 s each); epochs are not.
+    "quick": Budget(episodes=500, steps=6000, batch_size=64, seeds=(1, 2, 3), eval_episodes=50),
+    "full": Budget(episodes=1000, steps=20000, batch_size=64, seeds=(1, 2, 3), eval_episodes=100),
 }
 
 # The paper's structure (L=2, M=2, N=2, S=8, DDPM 50, EMA) at width 128 and denoiser depth 4, tuned for a
 # small CPU budget (measured on this task, 2000 in-process steps, 30 eval episodes): predicting the clean
 # sample instead of the noise and no dropout took success from 0.00 to 0.10, and re-planning every 2 steps
-# instead of 4 (the arm must react to the cubes appearing) to 0.27.
+# instead of 4 (the arm must react to the cubes appearing) to 0.27. Re-planning every step: the second action
+# of a chunk is predicted before the policy sees whether the cubes have appeared, so at the step they appear
+# the arm lurched in a guessed direction, off the demos' paths, and then stopped short of the cube (upper
+# bound, 500 demos x 6000 steps, one checkpoint evaluated both ways on 30 episodes: 0.80 -> 0.90).
 BASE_FLAGS = (
     "--policy.dim_model=128",
     "--policy.denoiser_layers=4",
     "--policy.denoiser_dropout=0.0",
     "--policy.denoiser_attn_dropout=0.0",
     "--policy.prediction_type=sample",
-    "--policy.n_action_steps=2",
+    "--policy.n_action_steps=1",
     "--policy.optimizer_lr=1e-3",
     "--policy.scheduler_warmup_steps=100",
     "--policy.ema_decay=0.995",
@@ -139,6 +145,7 @@ BENCHMARK = runner.Benchmark(
     variants=VARIANTS,
     base_flags=BASE_FLAGS,
     chance=1 / 3,
+    trainer="lerobot-vpwem-train",
 )
 
 

@@ -27,7 +27,7 @@ from dataclasses import replace
 import runner
 from lerobot.configs.policies import PreTrainedConfig
 from baselines_cue_recall import TASK
-from memory_probe import load_policy, probe
+from memory_probe import load_memory_policy, probe
 from runner import Budget, Task, Variant
 
 from lerobot_cli import EVAL_SEED, mean_std
@@ -83,7 +83,7 @@ def probe_memory(checkpoint: Path, task: Task) -> dict:
     """Target accuracy and cue shift of the episodic memory at the step before the go step."""
     if not PreTrainedConfig.from_pretrained(checkpoint).use_episodic_memory:
         return {}  # a memory-off row: nothing to probe
-    policy, preprocessor, postprocessor = load_policy(checkpoint)
+    policy, preprocessor, postprocessor = load_memory_policy(checkpoint)
     go_step = task.env["go_step"]
     result = probe(policy, preprocessor, postprocessor, task.env, PROBE_EPISODES_PER_TARGET, go_step, False, EVAL_SEED)
     last = next(r for r in result["rows"] if r["step"] == go_step - 1)

@@ -19,9 +19,10 @@ Writes ``--out`` (default ``outputs/bench_train_speed``): results.json and resul
 from __future__ import annotations
 
 import argparse
-import shutil
+import dataclasses
 import json
 import re
+import shutil
 import statistics
 import sys
 from pathlib import Path
@@ -33,7 +34,12 @@ from runner import Budget, Task, _dataset
 from lerobot_cli import lerobot_train, machine
 
 CONFIGS: dict[str, tuple[Task, Budget, tuple[str, ...]]] = {
-    "mikasa_stock": (mikasa_memory.TASKS["stock"], mikasa_memory.BUDGETS["quick"], mikasa_memory.BASE_FLAGS),
+    # Step time does not depend on the demo count: 100 demos (the quick budget collects 500) keep setup short.
+    "mikasa_stock": (
+        mikasa_memory.TASKS["stock"],
+        dataclasses.replace(mikasa_memory.BUDGETS["quick"], episodes=100),
+        mikasa_memory.BASE_FLAGS,
+    ),
     "cue_recall_delay38": (
         baselines_cue_recall.TASK,
         baselines_cue_recall.BUDGETS["quick"],

@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from helpers import mikasa_skip_reason, robosuite_skip_reason, tiny_config
@@ -17,9 +18,11 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 
 import baselines  # noqa: E402
 import baselines_cue_recall  # noqa: E402
+import checkpoints  # noqa: E402
 import long_square  # noqa: E402
 import memory_probe  # noqa: E402
 import mikasa_memory  # noqa: E402
+import mikasa_outcomes  # noqa: E402
 import runner  # noqa: E402
 
 from presets import CUE_RECALL_CPU_FLAGS  # noqa: E402
@@ -89,6 +92,7 @@ def test_mikasa_benchmark_runs_end_to_end_and_resumes(tmp_path):
     assert all(r["eval_episodes"] == 2 and 0.0 <= r["success_mean"] <= 1.0 for r in summary["rows"])
     runs = json.loads((tmp_path / "results.json").read_text())["runs"]
     assert runs[0]["flags"][: len(mikasa_memory.BASE_FLAGS)] == list(mikasa_memory.BASE_FLAGS)
+    assert runs[0]["trainer"] == "lerobot-vpwem-train" and "--policy.n_action_steps=1" in runs[0]["flags"]
     assert not (tmp_path / "stock" / "dp_vpwem_seed1_steps4" / "train" / "checkpoints").exists()  # logs only
     # A rerun finds every run done: nothing is retrained.
     _benchmark("mikasa_memory.py", tmp_path, "--tasks", "stock")
@@ -114,7 +118,7 @@ def test_long_square_benchmark_runs_end_to_end_on_short_episodes(tmp_path):
     assert [r["variant"] for r in summary["rows"]] == ["DP-PTP (L=8)"]
     (run,) = json.loads((tmp_path / "results.json").read_text())["runs"]
     assert run["trainer"] == "lerobot-vpwem-train" and "--policy.ptp_num_samples=4" in run["flags"]
-    assert "--policy.n_action_steps=8" in run["flags"] and "--policy.n_action_steps=2" not in run["flags"]
+    assert "--policy.n_action_steps=8" in run["flags"] and "--policy.n_action_steps=1" not in run["flags"]
     (dataset,) = json.loads((tmp_path / "results.json").read_text())["datasets"].values()
     assert dataset["episodes"] == 2 and dataset["expert_success"] == 0.0  # 30-step smoke episodes: too short
 
@@ -181,7 +185,7 @@ def test_memory_probe_runs_on_a_saved_checkpoint(tmp_path):
 def test_memory_probe_refuses_a_policy_without_episodic_memory(tmp_path):
     _save_cue_recall_policy(tmp_path / "model", use_episodic_memory=False)
     with pytest.raises(SystemExit, match="without episodic memory"):
-        memory_probe.load_policy(tmp_path / "model")
+        memory_probe.load_memory_policy(tmp_path / "model")
 
 
 @pytest.mark.slow
@@ -201,3 +205,49 @@ def test_seed_sweep_trains_a_two_stage_run_in_memory_and_probes_it(tmp_path):
     assert "| cue_recall_delay38 | DP-VPWEM two-stage | 4 | 1 | " in hypotheses
     memory_off_row = next(line for line in hypotheses.splitlines() if line.startswith("| cue_recall_delay38 | DP (memory off) | 4 | 1 | "))
     assert memory_off_row.endswith("| - |")  # no cue shift without episodic memory
+
+
+# --- mikasa_outcomes.py: how MIKASA episodes end ----------------------------------------------------------
+
+@pytest.mark.parametrize(
+    "distances, info, expected",
+    [
+        ([0.03, 0.20, 0.30], {"is_success": True, "rested_on_other": False}, "success"),
+        ([0.03, 0.20, 0.30], {"is_success": False, "rested_on_other": True}, "rested on another cube"),
+        ([0.20, 0.04, 0.30], {"is_success": False, "rested_on_other": False}, "ended nearest a wrong cube"),
+        ([0.07, 0.20, 0.30], {"is_success": False, "rested_on_other": False}, "stopped short"),
+        ([0.03, 0.20, 0.30], {"is_success": False, "rested_on_other": False}, "moving at the end"),
+    ],
+)
+def test_mikasa_outcome_sorts_a_failed_episode_by_how_it_ended(distances, info, expected):
+    assert mikasa_outcomes.outcome(np.array(distances), 0, info) == expected
+
+
+@pytest.mark.skipif(mikasa_skip_reason() is not None, reason=str(mikasa_skip_reason()))
+def test_mikasa_outcomes_rolls_a_saved_checkpoint_and_overrides_its_replanning(tmp_path):
+    shapes = {"observation.state": (25,), "observation.environment_state": (15,), "action": (4,)}  # cue visible
+    config = tiny_config(
+        input_features={
+            "observation.state": PolicyFeature(FeatureType.STATE, shapes["observation.state"]),
+            "observation.environment_state": PolicyFeature(FeatureType.ENV, shapes["observation.environment_state"]),
+        },
+        output_features={"action": PolicyFeature(FeatureType.ACTION, shapes["action"])},
+        max_history_frames=25, n_action_steps=4,
+    )
+    stats = {key: {"min": -torch.ones(shape), "max": torch.ones(shape)} for key, shape in shapes.items()}
+    for part in (VpwemPolicy(config), *make_pre_post_processors(config, dataset_stats=stats)):
+        part.save_pretrained(tmp_path / "model")
+    out = tmp_path / "outcomes"
+    args = ["--policy-path", str(tmp_path / "model"), "--task", "stock_cue_visible", "--episodes", "2",
+            "--n-action-steps", "1", "--out", str(out)]
+    assert mikasa_outcomes.main(args) == 0
+    result = json.loads((out / "outcomes.json").read_text())
+    assert result["setup"]["n_action_steps"] == 1  # the override, not the saved 4
+    assert [e["seed"] for e in result["per_episode"]] == [10_000, 10_001]
+    assert sum(result["rates"].values()) == pytest.approx(1.0)
+    assert all(e["outcome"] in mikasa_outcomes.OUTCOMES for e in result["per_episode"])
+    assert "| stopped short |" in (out / "outcomes.md").read_text()
+    with pytest.raises(ValueError, match="no field 'n_action_stepz'"):
+        checkpoints.load_policy(tmp_path / "model", n_action_stepz=1)
+    with pytest.raises(SystemExit, match="camera task"):
+        mikasa_outcomes.main(["--policy-path", str(tmp_path / "model"), "--task", "rgb"])

@@ -184,7 +184,9 @@ def test_privileged_oracle_never_reaches_the_observation(env):
 def test_expert_succeeds_and_wrong_cube_fails(env):
     _, infos = rollout(env, mikasa_expert, seed=0)
     assert [info["is_success"] for info in infos] == [False] * env.episode_length + [True]
-    assert infos[-1]["mikasa_success"] and not infos[-1]["rested_on_other"]
+    assert infos[-1]["mikasa_success"] and not infos[-1]["rested_on_other"] and infos[-1]["at_rest"]
+    # infos[0] is the reset; infos[t + 1] follows step t: held still, then moving toward its cube
+    assert infos[env.manipulation_start]["at_rest"] and not infos[env.manipulation_start + 1]["at_rest"]
     for offset in (1, 2):
         _, infos = rollout(env, lambda e: wrong_cube_expert(e, offset), seed=0)
         assert not any(info["is_success"] for info in infos)

@@ -325,6 +325,7 @@ class MikasaRememberColor(gym.Env):
             "is_success": success,
             "mikasa_success": self._rested_on_target,
             "rested_on_other": self._rested_on_other,
+            "at_rest": static,
         }
         return self._obs(ms_obs), float(success), terminated, False, info
 

@@ -1,0 +1,22 @@
+"""Load a trained checkpoint (any policy type lerobot-train writes) with its pre/post-processors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+
+def load_policy(path: Path, **config_overrides):
+    """``config_overrides`` replace saved config fields before the policy is built (e.g. an inference-only
+    ``n_action_steps``). Returns (policy in eval mode, preprocessor, postprocessor)."""
+    config = PreTrainedConfig.from_pretrained(path)
+    for name, value in config_overrides.items():
+        if not hasattr(config, name):
+            raise ValueError(f"{config.type!r} configs have no field {name!r}.")
+        setattr(config, name, value)
+    policy = get_policy_class(config.type).from_pretrained(path, config=config)
+    preprocessor, postprocessor = make_pre_post_processors(config, pretrained_path=str(path))
+    policy.eval()
+    return policy, preprocessor, postprocessor

@@ -1,0 +1,131 @@
+"""How does a MIKASA checkpoint fail? Rolls it out and sorts every episode by how it ended.
+
+A success rate says how often the arm ends at rest on the cued cube; this says what the other episodes did,
+which tells a memory failure from a control failure:
+
+- ``success``: the strict rule (at rest within 5 cm of the cued cube, never at rest on another);
+- ``rested on another cube``: at some step at rest within 5 cm of a wrong cube;
+- ``ended nearest a wrong cube``: it went for the wrong cube (what a memory failure looks like);
+- ``stopped short``: the cued cube is the nearest but more than 5 cm away (a control failure);
+- ``moving at the end``: within 5 cm of the cued cube but not at rest at the last step.
+
+It also counts the episodes whose arm moved (any action component above 0.5 in magnitude; the expert holds
+still with noise 0.1) before the cubes appeared: a lurch on a guessed direction, which an action chunk
+executed open-loop across that step produces. ``--n-action-steps`` replans at another rate than the
+checkpoint's (an inference-only setting), so one checkpoint can be compared both ways.
+
+    python benchmarks/mikasa_outcomes.py --policy-path outputs/.../pretrained_model --task stock_cue_visible
+
+Rolls the episodes the benchmark evaluates (env seeds 10000.. by default) through the same
+pre-processor -> ``select_action`` -> post-processor path as ``lerobot-eval``, one env, one episode at a
+time. Prints a table and writes ``--out``/outcomes.json and outcomes.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import torch
+from checkpoints import load_policy
+from lerobot.envs.utils import preprocess_observation
+from lerobot_cli import EVAL_SEED
+from mikasa_memory import TASKS
+
+from lerobot_vpwem.envs.mikasa import GOAL_THRESH, MikasaRememberColor
+
+OUTCOMES = ("success", "rested on another cube", "ended nearest a wrong cube", "stopped short", "moving at the end")
+EARLY_MOVE = 0.5  # |action| above this before the cubes appear counts as a move
+
+
+def outcome(final_distances: np.ndarray, target: int, info: dict) -> str:
+    """final_distances (n_cubes,): TCP to each cube centre at the last step; ``info`` the last step's info."""
+    if info["is_success"]:
+        return "success"
+    if info["rested_on_other"]:
+        return "rested on another cube"
+    if int(np.argmin(final_distances)) != target:
+        return "ended nearest a wrong cube"
+    if final_distances[target] > GOAL_THRESH:
+        return "stopped short"
+    return "moving at the end"
+
+
+@torch.no_grad()
+def rollout(policy, preprocessor, postprocessor, env: MikasaRememberColor, seed: int) -> dict:
+    """One episode; returns its outcome, the final distance to the cued cube and whether it moved early."""
+    obs, _ = env.reset(seed=seed)
+    policy.reset()
+    moved_early = False
+    for _ in range(env.episode_length):
+        batch = {key: np.asarray(value)[None] for key, value in obs.items()}  # a batch of one env
+        batch = preprocessor({**preprocess_observation(batch), "task": [env.task_description]})
+        action = postprocessor(policy.select_action(batch)).numpy()[0]  # (4,)
+        moved_early |= env.t < env.manipulation_start and bool(np.abs(action[:3]).max() > EARLY_MOVE)
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    distances = np.linalg.norm(env.cube_positions() - env.tcp_position, axis=1)  # (n_cubes,)
+    return {
+        "seed": seed,
+        "outcome": outcome(distances, env.target_index, info),
+        "distance_to_cued_cube": round(float(distances[env.target_index]), 4),
+        "moved_before_cubes_appeared": moved_early,
+    }
+
+
+def summarise(episodes: list[dict]) -> dict:
+    counts = Counter(e["outcome"] for e in episodes)
+    return {
+        "episodes": len(episodes),
+        "rates": {name: counts[name] / len(episodes) for name in OUTCOMES},
+        "moved_before_cubes_appeared": sum(e["moved_before_cubes_appeared"] for e in episodes) / len(episodes),
+    }
+
+
+def table(summary: dict) -> str:
+    lines = ["| outcome | fraction of episodes |", "|---|---|"]
+    lines += [f"| {name} | {rate:.2f} |" for name, rate in summary["rates"].items()]
+    lines.append(f"| (moved before the cubes appeared) | {summary['moved_before_cubes_appeared']:.2f} |")
+    return "\n".join(lines) + f"\n\n{summary['episodes']} episodes\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--policy-path", type=Path, required=True, help="a pretrained_model folder")
+    parser.add_argument("--task", choices=sorted(TASKS), default="stock", help="a mikasa_memory.py task")
+    parser.add_argument("--episodes", type=int, default=30)
+    parser.add_argument("--seed", type=int, default=EVAL_SEED, help="first env seed; also seeds the diffusion noise")
+    parser.add_argument("--n-action-steps", type=int, default=None, help="replan every this many steps (default: saved)")
+    parser.add_argument("--out", type=Path, default=Path("outputs/mikasa_outcomes"))
+    args = parser.parse_args(argv)
+    task = TASKS[args.task]
+    if "obs_type" in task.env:
+        raise SystemExit(f"--task {args.task} is a camera task; this tool rolls out state-mode tasks only.")
+    overrides = {} if args.n_action_steps is None else {"n_action_steps": args.n_action_steps}
+    policy, preprocessor, postprocessor = load_policy(args.policy_path, **overrides)
+    env = MikasaRememberColor(render_mode=None, **task.env)
+    torch.manual_seed(args.seed)
+    try:
+        episodes = [rollout(policy, preprocessor, postprocessor, env, args.seed + i) for i in range(args.episodes)]
+    finally:
+        env.close()
+    summary = summarise(episodes)
+    setup = {"policy_path": str(args.policy_path), "task": args.task, "env": task.env, "seed": args.seed,
+             "n_action_steps": policy.config.n_action_steps}
+    report = table(summary)
+    print(report)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "outcomes.json").write_text(json.dumps({"setup": setup, **summary, "per_episode": episodes}, indent=2))
+    command = " ".join(argv if argv is not None else sys.argv[1:])
+    (args.out / "outcomes.md").write_text(f"`python benchmarks/mikasa_outcomes.py {command}`\n\n{report}")
+    print(f"outcomes: {args.out / 'outcomes.json'}, {args.out / 'outcomes.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
