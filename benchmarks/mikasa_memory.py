@@ -40,7 +40,7 @@ BUDGETS = {
     ),
     # Sized for 2 CPU cores (a memory-off run trains in ~10 min with lerobot-vpwem-train). Measured on the
     # Markovian upper bound (memory-off DP, seed 1, 30 episodes, replanning every step): 100 demos x 2000
-    # steps 0.47, 100 x 6000 0.83, 500 x 6000 0.90. Collecting demos is cheap (~0.8 s each); epochs are not.
+    # steps 0.53, 100 x 6000 0.83, 500 x 6000 0.90 (docs/results/mikasa_upper_bound.md). Collecting demos is cheap (~0.8 s each); epochs are not.
     "quick": Budget(episodes=500, steps=6000, batch_size=64, seeds=(1, 2, 3), eval_episodes=50),
     "full": Budget(episodes=1000, steps=20000, batch_size=64, seeds=(1, 2, 3), eval_episodes=100),
 }
