@@ -7,6 +7,8 @@ from pathlib import Path
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
+import lerobot_vpwem  # noqa: F401  (registers the vpwem / mail_vpwem policy types for from_pretrained)
+
 
 def load_policy(path: Path, **config_overrides):
     """``config_overrides`` replace saved config fields before the policy is built (e.g. an inference-only

@@ -12,7 +12,9 @@ Tasks (non-privileged state observation unless noted; see ``lerobot_vpwem/envs/m
 
 Variants: ``DP-VPWEM`` (recurrent summary cache, the default), ``DP-VPWEM (input cache)`` (the reference
 code's finite receptive field, on the long-delay tasks) and ``DP (memory off)``, all with the same denoiser,
-size, data and step budget. Every run is ``lerobot-vpwem-train`` (the same losses as ``lerobot-train``, ~3x
+size, data and step budget; and the memory fixes under test (``MEMORY_FIXES``, docs/memory_sweep.md):
+``DP-VPWEM memory batch-norm``, ``... condition layers``, ``... memory batch-norm + recall`` and
+``... + residual recall`` (``--variants`` picks rows). Every run is ``lerobot-vpwem-train`` (the same losses as ``lerobot-train``, ~3x
 faster here; ``--trainer`` picks another) then ``lerobot-eval`` on env seeds disjoint from
 the demos'. Success is the strict rule (``info["is_success"]``): the arm ends at rest on the cued cube and
 never rested on another; chance is 1/3.
@@ -104,8 +106,24 @@ TASKS = {
 VPWEM = Variant("DP-VPWEM")
 INPUT_CACHE = Variant("DP-VPWEM (input cache)", ("--policy.summary_cache_mode=input",))
 MEMORY_OFF = Variant("DP (memory off)", ("--policy.use_episodic_memory=false",))
+# The CueRecall seed sweep's fix for the bifurcation (docs/memory_sweep.md): memory used on 9 of 10 seeds.
+VPWEM_BN = Variant("DP-VPWEM memory batch-norm", ("--policy.memory_norm=batch",))
+# The cue says which of the cubes that the working memory shows is the target: let the memory rewrite the
+# working-memory tokens before the denoiser reads them (Chi's condition encoder), as the state MLP does with
+# the cue in the upper bound.
+VPWEM_COND = Variant("DP-VPWEM condition layers", ("--policy.condition_layers=2",))
+# The probe (mikasa_memory_probe.py) finds the cue squashed by the compressor: ask the memory to keep what
+# it was pushed (an auxiliary recall loss, nn/recall.py), as the whole frame or its episode-specific residual.
+VPWEM_RECALL = Variant("DP-VPWEM memory batch-norm + recall", ("--policy.memory_norm=batch", "--policy.memory_recall_weight=1"))
+VPWEM_RESIDUAL = Variant(
+    "DP-VPWEM memory batch-norm + residual recall",
+    ("--policy.memory_norm=batch", "--policy.memory_recall_weight=1", "--policy.memory_recall_target=residual"),
+)
 DELAY_TASKS = ("gap5", "gap30", "gap100", "gap300", "long")
-VARIANTS = {name: [VPWEM, INPUT_CACHE, MEMORY_OFF] if name in DELAY_TASKS else [VPWEM, MEMORY_OFF] for name in TASKS}
+MEMORY_FIXES = [VPWEM_BN, VPWEM_COND, VPWEM_RECALL, VPWEM_RESIDUAL]
+VARIANTS = {
+    name: [VPWEM, *MEMORY_FIXES, *([INPUT_CACHE] if name in DELAY_TASKS else []), MEMORY_OFF] for name in TASKS
+}
 
 
 def delay_plot(summary: list[dict], path: Path) -> None:
@@ -116,7 +134,7 @@ def delay_plot(summary: list[dict], path: Path) -> None:
 
     gaps = {name: int(name.removeprefix("gap")) for name in TASKS if name.startswith("gap")}
     fig, ax = plt.subplots(figsize=(4.8, 3.4))
-    for variant in (VPWEM, INPUT_CACHE, MEMORY_OFF):
+    for variant in (VPWEM, *MEMORY_FIXES, INPUT_CACHE, MEMORY_OFF):
         points = sorted(
             (gaps[r["task"]], r["success_mean"], r["success_std"])
             for r in summary

@@ -22,6 +22,7 @@ import checkpoints  # noqa: E402
 import long_square  # noqa: E402
 import memory_probe  # noqa: E402
 import mikasa_memory  # noqa: E402
+import mikasa_memory_probe  # noqa: E402
 import mikasa_outcomes  # noqa: E402
 import runner  # noqa: E402
 
@@ -87,7 +88,8 @@ def _benchmark(script: str, out: Path, *args: str) -> dict:
 @pytest.mark.slow
 @pytest.mark.skipif(mikasa_skip_reason() is not None, reason=str(mikasa_skip_reason()))
 def test_mikasa_benchmark_runs_end_to_end_and_resumes(tmp_path):
-    summary = _benchmark("mikasa_memory.py", tmp_path, "--tasks", "stock")
+    variants = ("--tasks", "stock", "--variants", "DP-VPWEM,DP (memory off)")
+    summary = _benchmark("mikasa_memory.py", tmp_path, *variants)
     assert [(r["task"], r["variant"]) for r in summary["rows"]] == [("stock", "DP-VPWEM"), ("stock", "DP (memory off)")]
     assert all(r["eval_episodes"] == 2 and 0.0 <= r["success_mean"] <= 1.0 for r in summary["rows"])
     runs = json.loads((tmp_path / "results.json").read_text())["runs"]
@@ -95,7 +97,7 @@ def test_mikasa_benchmark_runs_end_to_end_and_resumes(tmp_path):
     assert runs[0]["trainer"] == "lerobot-vpwem-train" and "--policy.n_action_steps=1" in runs[0]["flags"]
     assert not (tmp_path / "stock" / "dp_vpwem_seed1_steps4" / "train" / "checkpoints").exists()  # logs only
     # A rerun finds every run done: nothing is retrained.
-    _benchmark("mikasa_memory.py", tmp_path, "--tasks", "stock")
+    _benchmark("mikasa_memory.py", tmp_path, *variants)
     assert json.loads((tmp_path / "results.json").read_text())["runs"] == runs
 
 
@@ -186,6 +188,76 @@ def test_memory_probe_refuses_a_policy_without_episodic_memory(tmp_path):
     _save_cue_recall_policy(tmp_path / "model", use_episodic_memory=False)
     with pytest.raises(SystemExit, match="without episodic memory"):
         memory_probe.load_memory_policy(tmp_path / "model")
+
+
+def _mikasa_shaped_dataset(root: Path, cue_frames: int = 1, length: int = 10) -> None:
+    """Six episodes, two per cued colour: the cued cube alone visible at the centre for ``cue_frames``, then
+    all three at random places (MIKASA's state layout: per cube x, y, z, visible)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    names = [f"cube{k}_{f}" for k in range(3) for f in ("x", "y", "z", "visible")]
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (5,), "names": [f"s{i}" for i in range(5)]},
+        "observation.environment_state": {"dtype": "float32", "shape": (12,), "names": names},
+        "action": {"dtype": "float32", "shape": (2,), "names": ["a0", "a1"]},
+    }
+    dataset = LeRobotDataset.create("local/mikasa_shaped", 10, features=features, root=root, use_videos=False)
+    rng = np.random.default_rng(0)
+    for episode in range(6):
+        cued = episode % 3
+        for t in range(length):
+            cubes = np.zeros((3, 4), np.float32)
+            if t < cue_frames:  # the cued cube alone, at the centre
+                cubes[cued] = (0.0, 0.0, 0.5, 1.0)
+            else:
+                cubes[:, :3], cubes[:, 3] = rng.uniform(-1, 1, (3, 3)), 1.0
+            dataset.add_frame({
+                "observation.state": 0.01 * rng.normal(size=5).astype(np.float32),
+                "observation.environment_state": cubes.reshape(-1),
+                "action": rng.normal(size=2).astype(np.float32),
+                "task": "remember the colour",
+            })
+        dataset.save_episode()
+    dataset.finalize()
+
+
+def _save_mikasa_shaped_policy(path: Path, dataset_root: Path, **overrides) -> None:
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    config = tiny_config(**overrides)
+    config.input_features["observation.environment_state"] = PolicyFeature(FeatureType.ENV, (12,))
+    stats = {key: {"min": -torch.ones(n), "max": torch.ones(n)} for key, n in (
+        ("observation.state", 5), ("observation.environment_state", 12), ("action", 2))}
+    torch.manual_seed(0)
+    meta = LeRobotDatasetMetadata("local/mikasa_shaped", root=dataset_root)
+    for part in (VpwemPolicy(config, dataset_meta=meta), *make_pre_post_processors(config, dataset_stats=stats)):
+        part.save_pretrained(path)
+
+
+def test_mikasa_memory_probe_reads_the_cue_from_the_demos(tmp_path):
+    _mikasa_shaped_dataset(tmp_path / "data")
+    _save_mikasa_shaped_policy(
+        tmp_path / "model", tmp_path / "data", condition_layers=1, condition_heads=2, history_sampling="dense",
+        memory_frame_choice="first",  # training pushes exactly the frames inference pushes, as MIKASA's flags do
+    )
+    args = ["--policy-path", str(tmp_path / "model"), "--dataset", str(tmp_path / "data"), "--frames", "1,3",
+            "--out", str(tmp_path / "probe")]
+    assert mikasa_memory_probe.main(args) == 0
+    rows = {(r["frame"], r["what"]): r for r in json.loads((tmp_path / "probe" / "probe.json").read_text())["rows"]}
+    assert set(rows) == {(0, "frame 0 embedding"), *((t, w) for t in (1, 3) for w in ("working", "memory", "condition"))}
+    assert rows[0, "frame 0 embedding"]["accuracy"] == 1.0  # the cued cube alone is visible in frame 0
+    # L = 2, one push per 3 frames: nothing pushed at frame 1 (the memory is the same learned constant for all
+    # episodes), frame 0 pushed at frame 2 (it moves even an untrained memory).
+    assert rows[1, "memory"]["pushed"] == 0.0 and rows[1, "memory"]["cue_shift"] == pytest.approx(0.0, abs=1e-6)
+    assert rows[3, "memory"]["pushed"] == 1.0 and rows[3, "memory"]["cue_shift"] > 0.0
+    assert "| 3 | memory | 1.0 |" in (tmp_path / "probe" / "probe.md").read_text()
+    # The demos replayed through select_action build the memory that training computes.
+    assert json.loads((tmp_path / "probe" / "probe.json").read_text())["replay_max_relative_difference"] < 1e-4
+
+
+def test_mikasa_memory_probe_refuses_a_dataset_without_cube_flags():
+    with pytest.raises(SystemExit, match="cube\\*_visible"):
+        mikasa_memory_probe.cued_colour_column(["nut_x", "nut_y"])
 
 
 @pytest.mark.slow

@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from lerobot_vpwem.nn.denoiser import condition_visibility_mask
+from lerobot_vpwem.nn.denoiser import condition_mixing_mask, condition_visibility_mask
 from lerobot_vpwem.nn.ema import ExponentialMovingAverage
 from lerobot_vpwem.policies.mail_vpwem.modeling_mail_vpwem import MailVpwemPolicy
 from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy, select_by_past_actions
@@ -22,6 +22,33 @@ def test_condition_mask_hides_future_frames_only():
         [False, False, False, False, False],
         [False, False, False, False, False],
     ]
+
+
+def test_condition_mixing_mask_is_causal_in_time():
+    # rows / columns: mem, mem, o_{t-1}, o_t
+    assert condition_mixing_mask(n_memory_tokens=2, n_obs_tokens=2).tolist() == [
+        [False, False, True, True],
+        [False, False, True, True],
+        [False, False, False, True],
+        [False, False, False, False],
+    ]
+
+
+@pytest.mark.parametrize("policy_cls", [VpwemPolicy, MailVpwemPolicy])
+def test_condition_layers_let_the_memory_rewrite_working_tokens_but_never_show_a_newer_frame(policy_cls):
+    policy = tiny_policy(policy_cls=policy_cls, condition_layers=1, condition_heads=2).eval()
+    denoiser = policy.model.denoiser
+    working, episodic = torch.randn(3, 2, 32), torch.randn(3, 2, 32)
+    base = denoiser.encode_condition(working, episodic)  # (B, M + L, D): mem, mem, o_{t-1}, o_t
+    newer = working.clone()
+    newer[:, 1] += 1.0  # change o_t only
+    changed = denoiser.encode_condition(newer, episodic)
+    torch.testing.assert_close(changed[:, :3], base[:, :3])
+    assert not torch.allclose(changed[:, 3], base[:, 3])
+    other_memory = denoiser.encode_condition(working, episodic + 1.0)
+    assert not torch.allclose(other_memory[:, 2:], base[:, 2:])  # the memory reaches the working tokens
+    # Off by default: the paper's denoiser, no extra weights.
+    assert tiny_policy(policy_cls=policy_cls).model.denoiser.condition_encoder is None
 
 
 @pytest.mark.parametrize("images", [False, True])
@@ -168,6 +195,10 @@ def test_config_rejects_bad_values():
         tiny_config(n_action_steps=9, chunk_size=8)
     with pytest.raises(ValueError, match="divisible"):
         tiny_config(dim_model=33)
+    with pytest.raises(ValueError, match="condition_heads"):
+        tiny_config(condition_layers=1, condition_heads=5)
+    with pytest.raises(ValueError, match="condition_layers"):
+        tiny_config(condition_layers=-1)
 
 
 def test_error_on_missing_camera():

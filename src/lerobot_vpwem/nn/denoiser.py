@@ -25,6 +25,16 @@ def condition_visibility_mask(n_action_tokens: int, n_memory_tokens: int, n_obs_
     return torch.cat([always_visible, obs_hidden], dim=1)
 
 
+def condition_mixing_mask(n_memory_tokens: int, n_obs_tokens: int) -> Tensor:
+    """(M + L, M + L) bool, True where a condition token may NOT attend (nn.Transformer convention).
+
+    Memory tokens see the memory only; working-memory frame j sees the memory and frames <= j. Mixing
+    therefore never shows a token a frame newer than itself, so ``condition_visibility_mask`` still holds.
+    """
+    time = torch.cat([torch.full((n_memory_tokens,), -1), torch.arange(n_obs_tokens)])  # memory before frame 0
+    return time[None, :] > time[:, None]
+
+
 class MemoryConditionedDenoiser(nn.Module):
     """The interface every noise predictor shares, and the one way they all read memory.
 
@@ -32,9 +42,18 @@ class MemoryConditionedDenoiser(nn.Module):
     denoising step. Subclasses call ``_build_condition_inputs`` where they create their layers.
     """
 
-    def _build_condition_inputs(self, dim: int, n_memory_tokens: int) -> None:
+    def _build_condition_inputs(
+        self, dim: int, n_memory_tokens: int, n_obs_tokens: int, layers: int, heads: int, dropout: float
+    ) -> None:
         self.memory_in = nn.Linear(dim, dim) if n_memory_tokens > 0 else None
         self.obs_in = nn.Linear(dim, dim)
+        self.condition_encoder = None
+        if layers > 0:
+            layer = nn.TransformerEncoderLayer(
+                dim, heads, 4 * dim, dropout, activation="gelu", batch_first=True, norm_first=True
+            )
+            self.condition_encoder = nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
+            self.register_buffer("mixing_mask", condition_mixing_mask(n_memory_tokens, n_obs_tokens), persistent=False)
 
     def encode_condition(self, working: Tensor, episodic: Tensor | None) -> Tensor:
         """Step-independent condition tokens, computed once per decision.
@@ -46,7 +65,10 @@ class MemoryConditionedDenoiser(nn.Module):
             if episodic is None:
                 raise ValueError("This denoiser was built with episodic memory; pass the memory tokens.")
             tokens.insert(0, self.memory_in(episodic))
-        return torch.cat(tokens, dim=1)
+        condition = torch.cat(tokens, dim=1)
+        if self.condition_encoder is not None:
+            condition = self.condition_encoder(condition, mask=self.mixing_mask)
+        return condition
 
 
 class CausalTransformerDenoiser(MemoryConditionedDenoiser):
@@ -61,13 +83,15 @@ class CausalTransformerDenoiser(MemoryConditionedDenoiser):
         heads: int,
         dropout: float,
         attn_dropout: float,
+        condition_layers: int = 0,
+        condition_heads: int = 4,
     ):
         super().__init__()
         self.n_memory_tokens = n_memory_tokens
         self.action_in = nn.Linear(action_dim, dim)
         self.action_pos = nn.Parameter(torch.zeros(1, n_action_tokens, dim))
         self.step_embedding = DiffusionSinusoidalPosEmb(dim)
-        self._build_condition_inputs(dim, n_memory_tokens)
+        self._build_condition_inputs(dim, n_memory_tokens, n_obs_tokens, condition_layers, condition_heads, attn_dropout)
         self.cond_pos = nn.Parameter(torch.zeros(1, 1 + n_memory_tokens + n_obs_tokens, dim))
         self.cond_mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim))
         self.embed_dropout = nn.Dropout(dropout)

@@ -123,6 +123,13 @@ class MemoryPolicyConfig(PreTrainedConfig):
 
     # --- Denoiser input ---------------------------------------------------------------------------
     denoiser_dropout: float = 0.1  # dropout of the denoiser's input token embeddings (any denoiser)
+    # Pre-LN transformer-encoder layers over the condition tokens [episodic memory, working memory] before any
+    # denoiser reads them (Chi's `n_cond_layers`; 0 = the paper: each token enters on its own). With them a
+    # working-memory token can be rewritten by the memory (e.g. "which of the visible cubes is the cued one")
+    # instead of the denoiser's cross-attention having to combine two separate tokens. Causal in time: memory
+    # tokens see only the memory, working frame j sees the memory and frames <= j.
+    condition_layers: int = 0
+    condition_heads: int = 4
 
     # --- Past-token prediction (DP-PTP, Torne et al.) ----------------------------------------------
     # Every predicted sequence starts with the L-1 past actions a_{t-L+1}..a_{t-1}, and they are in the loss
@@ -190,6 +197,9 @@ class MemoryPolicyConfig(PreTrainedConfig):
         )
         _require(self.compressor_layers >= 1, "`compressor_layers` must be >= 1.")
         _require(self.n_memory_tokens >= 1, "`n_memory_tokens` must be >= 1.")
+        _require(self.condition_layers >= 0, f"`condition_layers` must be >= 0, got {self.condition_layers}.")
+        if self.condition_layers > 0:
+            _require_divides("condition_heads", self.condition_heads, self.dim_model)
         _choice("summary_cache_mode", self.summary_cache_mode, SUMMARY_CACHE_MODES)
         _choice("memory_frame_choice", self.memory_frame_choice, MEMORY_FRAME_CHOICES)
         _choice("history_sampling", self.history_sampling, HISTORY_SAMPLINGS)

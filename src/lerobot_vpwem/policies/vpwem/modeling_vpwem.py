@@ -87,13 +87,16 @@ class VpwemModel(nn.Module):
 
     @staticmethod
     def denoiser_layout(config: VpwemConfig) -> dict:
-        """Token layout every denoiser shares: action size, action / working / episodic token counts, width."""
+        """What every denoiser shares: action size, action / working / episodic token counts, width, and the
+        condition encoder's size."""
         return dict(
             action_dim=config.action_feature.shape[0],
             n_action_tokens=config.n_action_tokens,
             n_obs_tokens=config.n_obs_steps,
             n_memory_tokens=config.n_memory_tokens if config.use_episodic_memory else 0,
             dim=config.dim_model,
+            condition_layers=config.condition_layers,
+            condition_heads=config.condition_heads,
         )
 
     def train(self, mode: bool = True) -> VpwemModel:

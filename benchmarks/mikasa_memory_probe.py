@@ -1,0 +1,144 @@
+"""Does a trained policy's memory carry MIKASA's cue? An offline probe on the demos, no simulator.
+
+MIKASA rollouts are slow on CPU, and a policy that ignores its memory fails the same way whether the memory
+lost the cue or the denoiser never reads it. This probe tells the two apart on the training demos: for each
+episode (the cued colour is the one cube visible in its first frame) it builds the training sample at frame
+``t`` exactly as training does (``LeRobotDataset`` with the policy's delta indices, the policy's
+preprocessor, ``encode_history``, with the EMA weights that inference uses) and measures, with ``memory_probe.separation`` (leave-one-out
+nearest-centroid accuracy, chance 1 / n_colours; and the cue shift, the mean distance between the per-colour
+means over the mean norm), how well the cued colour can be read from
+
+- ``frame 0``: the encoder's embedding of the cue frame (what the compressor is given);
+- ``working``: the working memory (L frames; after the cue it should be at chance);
+- ``memory``: the episodic memory as the denoiser reads it (after ``memory_norm``);
+- ``condition``: the working-memory condition tokens as the denoiser reads them: with
+  ``condition_layers > 0`` the memory can rewrite them, otherwise they equal ``working`` up to a linear map.
+
+``--replay N`` also feeds N demos frame by frame through ``select_action`` and reports the largest relative
+difference between that memory and the training path's (a train / inference mismatch would show here). It
+is ~0 only where training pushes the frames inference pushes (``history_sampling=dense`` with
+``memory_frame_choice=first``, as the MIKASA benchmark trains); ``strided`` or ``random`` training reads other
+frames of the same segments by design.
+
+    python benchmarks/mikasa_memory_probe.py --policy-path RUN/train/checkpoints/last/pretrained_model \\
+        --dataset outputs/bench_mikasa/data/stock_500 --frames 2,6,12,18
+
+Prints a table and writes ``--out``/probe.json and probe.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+from checkpoints import load_policy
+from lerobot.datasets.factory import resolve_delta_timestamps
+from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+from memory_probe import separation
+from torch.utils.data import default_collate
+
+ENV_STATE = "observation.environment_state"
+
+
+def cued_colour_column(names: list[str]) -> list[int]:
+    """Columns of the ``cube{k}_visible`` flags of a MIKASA state-mode ``environment_state``, in colour order."""
+    columns = [i for i, name in enumerate(names) if name.startswith("cube") and name.endswith("_visible")]
+    if not columns:
+        raise SystemExit(f"{ENV_STATE} has no cube*_visible columns ({names}): not a MIKASA state-mode dataset.")
+    return columns
+
+
+def probe(policy, preprocessor, root: Path, frames: list[int], n_episodes: int) -> list[dict]:
+    meta = LeRobotDatasetMetadata("local/probe", root=root)
+    dataset = LeRobotDataset("local/probe", root=root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
+    flags = cued_colour_column(meta.features[ENV_STATE]["names"])
+    starts = list(meta.episodes["dataset_from_index"])[:n_episodes]
+    lengths = list(meta.episodes["length"])[:n_episodes]
+    first = [dataset.hf_dataset[int(start)][ENV_STATE] for start in starts]
+    labels = torch.stack([torch.as_tensor(state)[flags].argmax() for state in first])  # (E,) cued colour
+    model = policy.model
+    rows = []
+    with torch.no_grad():
+        cue_frames = preprocessor(default_collate([dataset[int(start)] for start in starts]))
+        # (E, D): the cue frame alone, the newest frame of each sample's window
+        embedding = model.encoder({key: cue_frames[key][:, -1] for key in model.encoder.input_keys})
+        rows.append({"frame": 0, "what": "frame 0 embedding", **_separation(embedding, labels)})
+        for t in frames:
+            keep = [i for i, length in enumerate(lengths) if t < int(length)]
+            batch = preprocessor(default_collate([dataset[int(starts[i]) + t] for i in keep]))
+            working, episodic, info = policy.encode_history(batch)  # (E, L, D), (E, M, D)
+            episodic = model.normalize_memory(episodic)
+            condition = model.denoiser.encode_condition(working, episodic)[:, episodic.shape[1] :]  # (E, L, D)
+            pushed = info["memory_frames"]
+            for what, features in (("working", working), ("memory", episodic), ("condition", condition)):
+                rows.append({"frame": t, "what": what, "pushed": pushed, **_separation(features.flatten(1), labels[keep])})
+    return rows
+
+
+def replay_gap(policy, preprocessor, root: Path, n_episodes: int) -> float:
+    """Largest relative difference, over every frame of the first ``n_episodes`` demos, between the episodic
+    memory that inference builds (the demo's frames fed one by one through ``select_action``) and the one
+    training computes for the same frame: a large value would be a train / inference mismatch."""
+    meta = LeRobotDatasetMetadata("local/probe", root=root)
+    dataset = LeRobotDataset("local/probe", root=root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
+    keys = policy.model.encoder.input_keys
+    worst = 0.0
+    with torch.no_grad():
+        for start, length in list(zip(meta.episodes["dataset_from_index"], meta.episodes["length"], strict=True))[:n_episodes]:
+            policy.reset()
+            for t in range(int(length)):
+                sample = default_collate([dataset[int(start) + t]])
+                newest = preprocessor({key: sample[key][:, -1] for key in keys})  # (1, ...) this frame only
+                policy.select_action(newest)
+                _, trained, _ = policy.encode_history(preprocessor(sample))  # (1, M, D)
+                trained = policy.model.normalize_memory(trained)  # as the denoiser reads it, like episodic_memory
+                worst = max(worst, float((policy.episodic_memory - trained).norm() / trained.norm()))
+    return worst
+
+
+def _separation(features: torch.Tensor, labels: torch.Tensor) -> dict:
+    accuracy, shift = separation(features, labels)
+    return {"accuracy": accuracy, "cue_shift": shift, "episodes": len(labels)}
+
+
+def table(rows: list[dict]) -> str:
+    lines = ["| frame t | what | frames pushed | accuracy | cue shift |", "|---|---|---|---|---|"]
+    for row in rows:
+        pushed = f"{row['pushed']:.1f}" if "pushed" in row else "-"
+        lines.append(f"| {row['frame']} | {row['what']} | {pushed} | {row['accuracy']:.2f} | {row['cue_shift']:.3f} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--policy-path", type=Path, required=True, help="a pretrained_model folder")
+    parser.add_argument("--dataset", type=Path, required=True, help="root of the MIKASA state-mode training dataset")
+    parser.add_argument("--frames", default="2,6,12,18", help="comma-separated episode frame indices to probe at")
+    parser.add_argument("--episodes", type=int, default=150, help="first this many episodes of the dataset")
+    parser.add_argument("--replay", type=int, default=3, help="episodes replayed through select_action (0: none)")
+    parser.add_argument("--out", type=Path, default=Path("outputs/mikasa_memory_probe"))
+    args = parser.parse_args(argv)
+    policy, preprocessor, _ = load_policy(args.policy_path)
+    if not getattr(policy.config, "use_episodic_memory", False):
+        raise SystemExit(f"{args.policy_path} has no episodic memory: there is nothing to probe.")
+    # Probe the weights that act: the training path (encode_history) runs the online copy, inference the EMA.
+    policy.model.load_state_dict(policy.inference_model.state_dict())
+    rows = probe(policy, preprocessor, args.dataset, [int(t) for t in args.frames.split(",")], args.episodes)
+    report = table(rows)
+    gap = replay_gap(policy, preprocessor, args.dataset, args.replay) if args.replay else None
+    if gap is not None:
+        report += f"\n\nInference vs training memory on {args.replay} replayed demos: at most {gap:.2%} relative difference."
+    print(report)
+    args.out.mkdir(parents=True, exist_ok=True)
+    command = f"python benchmarks/mikasa_memory_probe.py {' '.join(argv or sys.argv[1:])}"
+    (args.out / "probe.json").write_text(json.dumps({"command": command, "rows": rows, "replay_max_relative_difference": gap}, indent=2))
+    (args.out / "probe.md").write_text(f"`{command}`\n\n{report}\n")
+    print(f"probe: {args.out / 'probe.json'}, {args.out / 'probe.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
