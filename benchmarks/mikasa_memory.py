@@ -13,9 +13,9 @@ Tasks (non-privileged state observation unless noted; see ``lerobot_vpwem/envs/m
 Variants: ``DP-VPWEM`` (recurrent summary cache, the default), ``DP-VPWEM (input cache)`` (the reference
 code's finite receptive field, on the long-delay tasks) and ``DP (memory off)``, all with the same denoiser,
 size, data and step budget; and the memory fixes under test (``MEMORY_FIXES``, docs/memory_sweep.md):
-``DP-VPWEM memory batch-norm``, ``... condition layers``, ``... memory batch-norm + recall`` and
-``... + residual recall`` (``--variants`` picks rows). Every run is ``lerobot-vpwem-train`` (the same losses as ``lerobot-train``, ~3x
-faster here; ``--trainer`` picks another) then ``lerobot-eval`` on env seeds disjoint from
+``DP-VPWEM memory batch-norm``, ``... condition layers``, ``... memory batch-norm + recall``,
+``... + residual recall`` and ``... + recall + condition layers`` (``--variants`` picks rows). Every run is
+``lerobot-vpwem-train`` (the same losses as ``lerobot-train``, ~3x faster here; ``--trainer`` picks another) then ``lerobot-eval`` on env seeds disjoint from
 the demos'. Success is the strict rule (``info["is_success"]``): the arm ends at rest on the cued cube and
 never rested on another; chance is 1/3.
 
@@ -119,8 +119,12 @@ VPWEM_RESIDUAL = Variant(
     "DP-VPWEM memory batch-norm + residual recall",
     ("--policy.memory_norm=batch", "--policy.memory_recall_weight=1", "--policy.memory_recall_target=residual"),
 )
+# Both halves: a memory that keeps the cue (recall) and working tokens it can rewrite (condition layers).
+VPWEM_RECALL_COND = Variant(
+    "DP-VPWEM memory batch-norm + recall + condition layers", (*VPWEM_RECALL.flags, *VPWEM_COND.flags)
+)
 DELAY_TASKS = ("gap5", "gap30", "gap100", "gap300", "long")
-MEMORY_FIXES = [VPWEM_BN, VPWEM_COND, VPWEM_RECALL, VPWEM_RESIDUAL]
+MEMORY_FIXES = [VPWEM_BN, VPWEM_COND, VPWEM_RECALL, VPWEM_RESIDUAL, VPWEM_RECALL_COND]
 VARIANTS = {
     name: [VPWEM, *MEMORY_FIXES, *([INPUT_CACHE] if name in DELAY_TASKS else []), MEMORY_OFF] for name in TASKS
 }
