@@ -15,8 +15,8 @@ code's finite receptive field, on the long-delay tasks) and ``DP (memory off)``,
 size, data and step budget; and the memory fixes under test (``MEMORY_FIXES``, docs/memory_sweep.md):
 ``DP-VPWEM memory batch-norm``, ``... condition layers``, ``... memory batch-norm + recall``,
 ``... + residual recall`` and ``... + recall + condition layers`` (``--variants`` picks rows). Every run is
-``lerobot-vpwem-train`` (the same losses as ``lerobot-train``, ~3x faster here; ``--trainer`` picks another) then ``lerobot-eval`` on env seeds disjoint from
-the demos'. Success is the strict rule (``info["is_success"]``): the arm ends at rest on the cued cube and
+``lerobot-vpwem-train`` (the same losses as ``lerobot-train``, ~3x faster here; ``--trainer`` picks another)
+then ``lerobot-eval`` on env seeds disjoint from the demos'. Success is the strict rule (``info["is_success"]``): the arm ends at rest on the cued cube and
 never rested on another; chance is 1/3.
 
     python benchmarks/mikasa_memory.py                       # quick budget, all tasks
@@ -42,7 +42,8 @@ BUDGETS = {
     ),
     # Sized for 2 CPU cores (a memory-off run trains in ~10 min with lerobot-vpwem-train). Measured on the
     # Markovian upper bound (memory-off DP, seed 1, 30 episodes, replanning every step): 100 demos x 2000
-    # steps 0.53, 100 x 6000 0.83, 500 x 6000 0.90 (docs/results/mikasa_upper_bound.md). Collecting demos is cheap (~0.8 s each); epochs are not.
+    # steps 0.53, 100 x 6000 0.83, 500 x 6000 0.90 (docs/results/mikasa_upper_bound.md). Collecting demos is
+    # cheap (~0.8 s each); epochs are not.
     "quick": Budget(episodes=500, steps=6000, batch_size=64, seeds=(1, 2, 3), eval_episodes=50),
     "full": Budget(episodes=1000, steps=20000, batch_size=64, seeds=(1, 2, 3), eval_episodes=100),
 }
@@ -114,10 +115,9 @@ VPWEM_BN = Variant("DP-VPWEM memory batch-norm", ("--policy.memory_norm=batch",)
 VPWEM_COND = Variant("DP-VPWEM condition layers", ("--policy.condition_layers=2",))
 # The probe (mikasa_memory_probe.py) finds the cue squashed by the compressor: ask the memory to keep what
 # it was pushed (an auxiliary recall loss, nn/recall.py), as the whole frame or its episode-specific residual.
-VPWEM_RECALL = Variant("DP-VPWEM memory batch-norm + recall", ("--policy.memory_norm=batch", "--policy.memory_recall_weight=1"))
+VPWEM_RECALL = Variant("DP-VPWEM memory batch-norm + recall", (*VPWEM_BN.flags, "--policy.memory_recall_weight=1"))
 VPWEM_RESIDUAL = Variant(
-    "DP-VPWEM memory batch-norm + residual recall",
-    ("--policy.memory_norm=batch", "--policy.memory_recall_weight=1", "--policy.memory_recall_target=residual"),
+    "DP-VPWEM memory batch-norm + residual recall", (*VPWEM_RECALL.flags, "--policy.memory_recall_target=residual")
 )
 # Both halves: a memory that keeps the cue (recall) and working tokens it can rewrite (condition layers).
 VPWEM_RECALL_COND = Variant(

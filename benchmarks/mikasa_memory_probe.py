@@ -4,8 +4,8 @@ MIKASA rollouts are slow on CPU, and a policy that ignores its memory fails the 
 lost the cue or the denoiser never reads it. This probe tells the two apart on the training demos: for each
 episode (the cued colour is the one cube visible in its first frame) it builds the training sample at frame
 ``t`` exactly as training does (``LeRobotDataset`` with the policy's delta indices, the policy's
-preprocessor, ``encode_history``, with the EMA weights that inference uses) and measures, with ``memory_probe.separation`` (leave-one-out
-nearest-centroid accuracy, chance 1 / n_colours; and the cue shift, the mean distance between the per-colour
+preprocessor, ``encode_history``, with the EMA weights that inference uses) and measures, with
+``memory_probe.separation`` (leave-one-out nearest-centroid accuracy, chance 1 / n_colours; and the cue shift, the mean distance between the per-colour
 means over the mean norm), how well the cued colour can be read from
 
 - ``frame 0``: the encoder's embedding of the cue frame (what the compressor is given);
@@ -37,27 +37,31 @@ import torch
 from checkpoints import load_policy
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+from lerobot.utils.constants import OBS_ENV_STATE
 from memory_probe import separation
 from torch.utils.data import default_collate
-
-ENV_STATE = "observation.environment_state"
 
 
 def cued_colour_column(names: list[str]) -> list[int]:
     """Columns of the ``cube{k}_visible`` flags of a MIKASA state-mode ``environment_state``, in colour order."""
     columns = [i for i, name in enumerate(names) if name.startswith("cube") and name.endswith("_visible")]
     if not columns:
-        raise SystemExit(f"{ENV_STATE} has no cube*_visible columns ({names}): not a MIKASA state-mode dataset.")
+        raise SystemExit(f"{OBS_ENV_STATE} has no cube*_visible columns ({names}): not a MIKASA state-mode dataset.")
     return columns
 
 
-def probe(policy, preprocessor, root: Path, frames: list[int], n_episodes: int) -> list[dict]:
+def training_samples(policy, root: Path) -> LeRobotDataset:
+    """The dataset at ``root`` with the policy's delta windows: item i is training's sample at frame i."""
     meta = LeRobotDatasetMetadata("local/probe", root=root)
-    dataset = LeRobotDataset("local/probe", root=root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
-    flags = cued_colour_column(meta.features[ENV_STATE]["names"])
+    return LeRobotDataset("local/probe", root=root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
+
+
+def probe(policy, preprocessor, dataset: LeRobotDataset, frames: list[int], n_episodes: int) -> list[dict]:
+    meta = dataset.meta
+    flags = cued_colour_column(meta.features[OBS_ENV_STATE]["names"])
     starts = list(meta.episodes["dataset_from_index"])[:n_episodes]
     lengths = list(meta.episodes["length"])[:n_episodes]
-    first = [dataset.hf_dataset[int(start)][ENV_STATE] for start in starts]
+    first = [dataset.hf_dataset[int(start)][OBS_ENV_STATE] for start in starts]
     labels = torch.stack([torch.as_tensor(state)[flags].argmax() for state in first])  # (E,) cued colour
     model = policy.model
     rows = []
@@ -78,12 +82,11 @@ def probe(policy, preprocessor, root: Path, frames: list[int], n_episodes: int) 
     return rows
 
 
-def replay_gap(policy, preprocessor, root: Path, n_episodes: int) -> float:
+def replay_gap(policy, preprocessor, dataset: LeRobotDataset, n_episodes: int) -> float:
     """Largest relative difference, over every frame of the first ``n_episodes`` demos, between the episodic
     memory that inference builds (the demo's frames fed one by one through ``select_action``) and the one
     training computes for the same frame: a large value would be a train / inference mismatch."""
-    meta = LeRobotDatasetMetadata("local/probe", root=root)
-    dataset = LeRobotDataset("local/probe", root=root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
+    meta = dataset.meta
     keys = policy.model.encoder.input_keys
     worst = 0.0
     with torch.no_grad():
@@ -126,9 +129,10 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"{args.policy_path} has no episodic memory: there is nothing to probe.")
     # Probe the weights that act: the training path (encode_history) runs the online copy, inference the EMA.
     policy.model.load_state_dict(policy.inference_model.state_dict())
-    rows = probe(policy, preprocessor, args.dataset, [int(t) for t in args.frames.split(",")], args.episodes)
+    dataset = training_samples(policy, args.dataset)
+    rows = probe(policy, preprocessor, dataset, [int(t) for t in args.frames.split(",")], args.episodes)
     report = table(rows)
-    gap = replay_gap(policy, preprocessor, args.dataset, args.replay) if args.replay else None
+    gap = replay_gap(policy, preprocessor, dataset, args.replay) if args.replay else None
     if gap is not None:
         report += f"\n\nInference vs training memory on {args.replay} replayed demos: at most {gap:.2%} relative difference."
     print(report)
