@@ -123,8 +123,27 @@ VPWEM_RESIDUAL = Variant(
 VPWEM_RECALL_COND = Variant(
     "DP-VPWEM memory batch-norm + recall + condition layers", (*VPWEM_RECALL.flags, *VPWEM_COND.flags)
 )
+# The cue selects one of the cubes the working memory shows: a product of two tokens, which the denoiser's
+# attention failed to compose even from a memory that kept the cue (recall). Hand every working-memory token
+# an MLP of itself and the memory, as the state MLP gets the cue next to the cubes in the upper bound.
+VPWEM_RECALL_FUSION = Variant(
+    "DP-VPWEM memory batch-norm + recall + memory fusion", (*VPWEM_RECALL.flags, "--policy.memory_fusion=mlp")
+)
+# The cue frame's embedding carries the cue only weakly (cue shift 0.29): the encoder learns through the
+# working memory only, and no action during the cue depends on its colour. Let the loss reach it through the
+# memory too.
+VPWEM_ENCODER_GRAD = Variant(
+    "DP-VPWEM memory batch-norm + recall + memory fusion + encoder grad",
+    (*VPWEM_RECALL_FUSION.flags, "--policy.memory_encoder_grad=true"),
+)
+VPWEM_BN_ENCODER_GRAD = Variant(
+    "DP-VPWEM memory batch-norm + encoder grad", (*VPWEM_BN.flags, "--policy.memory_encoder_grad=true")
+)
 DELAY_TASKS = ("gap5", "gap30", "gap100", "gap300", "long")
-MEMORY_FIXES = [VPWEM_BN, VPWEM_COND, VPWEM_RECALL, VPWEM_RESIDUAL, VPWEM_RECALL_COND]
+MEMORY_FIXES = [
+    VPWEM_BN, VPWEM_COND, VPWEM_RECALL, VPWEM_RESIDUAL, VPWEM_RECALL_COND, VPWEM_RECALL_FUSION, VPWEM_ENCODER_GRAD,
+    VPWEM_BN_ENCODER_GRAD,
+]
 VARIANTS = {
     name: [VPWEM, *MEMORY_FIXES, *([INPUT_CACHE] if name in DELAY_TASKS else []), MEMORY_OFF] for name in TASKS
 }

@@ -14,6 +14,11 @@ means over the mean norm), how well the cued colour can be read from
 - ``condition``: the working-memory condition tokens as the denoiser reads them: with
   ``condition_layers > 0`` the memory can rewrite them, otherwise they equal ``working`` up to a linear map.
 
+``--frame-loss-episodes N`` also measures the diffusion loss at every episode frame t on the last N demos
+(``noise_draws`` draws of noise and diffusion step per sample, seeded by t, so two checkpoints of one dataset
+see the same draws): where in the episode the memory lowers the loss, and so where the cue can pay at all
+(a memory-off checkpoint gives the baseline; this part runs for it too).
+
 ``--replay N`` also feeds N demos frame by frame through ``select_action`` and reports the largest relative
 difference between that memory and the training path's (a train / inference mismatch would show here). It
 is ~0 only where training pushes the frames inference pushes (``history_sampling=dense`` with
@@ -102,6 +107,29 @@ def replay_gap(policy, preprocessor, dataset: LeRobotDataset, n_episodes: int) -
     return worst
 
 
+def frame_loss(policy, preprocessor, dataset: LeRobotDataset, n_episodes: int, noise_draws: int) -> list[dict]:
+    """Mean diffusion loss (no auxiliary losses, no memory dropout) at every frame t of the last
+    ``n_episodes`` demos, over ``noise_draws`` seeded draws per sample."""
+    meta = dataset.meta
+    starts = list(meta.episodes["dataset_from_index"])[-n_episodes:]
+    lengths = list(meta.episodes["length"])[-n_episodes:]
+    rows = []
+    with torch.no_grad():
+        for t in range(max(int(length) for length in lengths)):
+            keep = [int(start) + t for start, length in zip(starts, lengths, strict=True) if t < int(length)]
+            batch = preprocessor(default_collate([dataset[i] for i in keep]))
+            torch.manual_seed(t)
+            loss = torch.stack([policy.diffusion_loss(batch) for _ in range(noise_draws)])  # (draws, E)
+            rows.append({"frame": t, "loss": loss.mean().item(), "episodes": len(keep)})
+    return rows
+
+
+def frame_loss_table(rows: list[dict]) -> str:
+    lines = ["| frame t | diffusion loss | episodes |", "|---|---|---|"]
+    lines += [f"| {row['frame']} | {row['loss']:.4f} | {row['episodes']} |" for row in rows]
+    return "\n".join(lines)
+
+
 def _separation(features: torch.Tensor, labels: torch.Tensor) -> dict:
     accuracy, shift = separation(features, labels)
     return {"accuracy": accuracy, "cue_shift": shift, "episodes": len(labels)}
@@ -122,23 +150,37 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", default="2,6,12,18", help="comma-separated episode frame indices to probe at")
     parser.add_argument("--episodes", type=int, default=150, help="first this many episodes of the dataset")
     parser.add_argument("--replay", type=int, default=3, help="episodes replayed through select_action (0: none)")
+    parser.add_argument(
+        "--frame-loss-episodes", type=int, default=0, help="per-frame diffusion loss on the last N demos (0: off)"
+    )
+    parser.add_argument("--noise-draws", type=int, default=8, help="noise draws per sample for --frame-loss-episodes")
     parser.add_argument("--out", type=Path, default=Path("outputs/mikasa_memory_probe"))
     args = parser.parse_args(argv)
     policy, preprocessor, _ = load_policy(args.policy_path)
-    if not getattr(policy.config, "use_episodic_memory", False):
-        raise SystemExit(f"{args.policy_path} has no episodic memory: there is nothing to probe.")
+    has_memory = getattr(policy.config, "use_episodic_memory", False)
+    if not has_memory and not args.frame_loss_episodes:
+        raise SystemExit(
+            f"{args.policy_path} has no episodic memory: there is nothing to probe (--frame-loss-episodes still "
+            "measures its per-frame loss)."
+        )
     # Probe the weights that act: the training path (encode_history) runs the online copy, inference the EMA.
     policy.model.load_state_dict(policy.inference_model.state_dict())
     dataset = training_samples(policy, args.dataset)
-    rows = probe(policy, preprocessor, dataset, [int(t) for t in args.frames.split(",")], args.episodes)
-    report = table(rows)
-    gap = replay_gap(policy, preprocessor, dataset, args.replay) if args.replay else None
+    frames = [int(t) for t in args.frames.split(",")]
+    rows = probe(policy, preprocessor, dataset, frames, args.episodes) if has_memory else []
+    report = table(rows) if rows else ""
+    gap = replay_gap(policy, preprocessor, dataset, args.replay) if args.replay and has_memory else None
     if gap is not None:
         report += f"\n\nInference vs training memory on {args.replay} replayed demos: at most {gap:.2%} relative difference."
+    losses = frame_loss(policy, preprocessor, dataset, args.frame_loss_episodes, args.noise_draws) if args.frame_loss_episodes else []
+    if losses:
+        report += f"\n\nDiffusion loss per frame, last {args.frame_loss_episodes} demos, {args.noise_draws} draws:\n\n"
+        report += frame_loss_table(losses)
     print(report)
     args.out.mkdir(parents=True, exist_ok=True)
     command = f"python benchmarks/mikasa_memory_probe.py {' '.join(argv or sys.argv[1:])}"
-    (args.out / "probe.json").write_text(json.dumps({"command": command, "rows": rows, "replay_max_relative_difference": gap}, indent=2))
+    result = {"command": command, "rows": rows, "replay_max_relative_difference": gap, "frame_loss": losses}
+    (args.out / "probe.json").write_text(json.dumps(result, indent=2))
     (args.out / "probe.md").write_text(f"`{command}`\n\n{report}\n")
     print(f"probe: {args.out / 'probe.json'}, {args.out / 'probe.md'}")
     return 0

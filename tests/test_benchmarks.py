@@ -255,6 +255,26 @@ def test_mikasa_memory_probe_reads_the_cue_from_the_demos(tmp_path):
     assert json.loads((tmp_path / "probe" / "probe.json").read_text())["replay_max_relative_difference"] < 1e-4
 
 
+@pytest.mark.parametrize("memory", [True, False])
+def test_mikasa_memory_probe_measures_the_loss_at_every_frame_with_the_same_draws(tmp_path, memory):
+    _mikasa_shaped_dataset(tmp_path / "data")
+    _save_mikasa_shaped_policy(tmp_path / "model", tmp_path / "data", use_episodic_memory=memory)
+    args = ["--policy-path", str(tmp_path / "model"), "--dataset", str(tmp_path / "data"), "--frames", "3",
+            "--replay", "0", "--frame-loss-episodes", "4", "--noise-draws", "2"]
+    losses = []
+    for run in ("a", "b"):
+        assert mikasa_memory_probe.main([*args, "--out", str(tmp_path / run)]) == 0
+        result = json.loads((tmp_path / run / "probe.json").read_text())
+        assert bool(result["rows"]) is memory  # the memory probe needs a memory, the loss does not
+        losses.append([row["loss"] for row in result["frame_loss"]])
+        assert [row["frame"] for row in result["frame_loss"]] == list(range(10))
+        assert all(row["episodes"] == 4 for row in result["frame_loss"])
+    assert losses[0] == losses[1] and all(loss > 0 for loss in losses[0])  # seeded by frame: comparable runs
+    if not memory:  # without --frame-loss-episodes there is nothing to measure
+        with pytest.raises(SystemExit, match="no episodic memory"):
+            mikasa_memory_probe.main(args[:6])
+
+
 def test_mikasa_memory_probe_refuses_a_dataset_without_cube_flags():
     with pytest.raises(SystemExit, match="cube\\*_visible"):
         mikasa_memory_probe.cued_colour_column(["nut_x", "nut_y"])

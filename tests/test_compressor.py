@@ -72,9 +72,9 @@ def test_cached_tensors_are_detached_and_only_last_pass_has_gradient():
     state, _ = unroll(compressor, frames)
     assert not state.obs_cache.requires_grad and not state.summaries.requires_grad
     valid = torch.ones(2, 5, dtype=torch.bool)
-    memory = compressor(frames, torch.arange(5).expand(2, -1), valid)
+    memory = compressor(frames.detach(), torch.arange(5).expand(2, -1), valid)  # as the policy encodes them
     memory.sum().backward()
-    # Frames enter the cache detached: no gradient reaches them, but the compressor's weights learn.
+    # Pushed frames enter the caches detached; the compressor's weights learn from the last pass.
     assert frames.grad is None
     assert compressor.queries.grad is not None and compressor.frame_proj.weight.grad is not None
 
@@ -165,6 +165,22 @@ def test_bptt_pushes_change_the_gradient_not_the_memory():
         from helpers import tiny_config
 
         tiny_config(compressor_bptt_pushes=-1)
+
+
+def test_frames_with_a_gradient_keep_it_in_the_last_pass_cache_only():
+    """Frames that require grad (the encoder learning through the memory) give the same memory, and the loss
+    reaches every frame still in the observation cache (S = 4 of 6 pushes here), none that were evicted."""
+    compressor = make_compressor()
+    frames, timesteps = torch.randn(2, 6, DIM), torch.arange(6).expand(2, -1)
+    valid = torch.ones(2, 6, dtype=torch.bool)
+    valid[1, :3] = False  # row 1 pushed 3 frames: all still cached
+    plain = compressor(frames, timesteps, valid)
+    trained = frames.clone().requires_grad_(True)
+    memory = compressor(trained, timesteps, valid)
+    torch.testing.assert_close(memory, plain)
+    memory.square().sum().backward()
+    reached = trained.grad.abs().sum(dim=-1) > 0  # (B, K)
+    assert reached.tolist() == [[False, False, True, True, True, True], [False, False, False, True, True, True]]
 
 
 def test_the_recall_loss_reads_only_pushed_frames_and_is_zero_without_a_push():

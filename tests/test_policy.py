@@ -35,9 +35,10 @@ def test_condition_mixing_mask_is_causal_in_time():
 
 
 @pytest.mark.parametrize("policy_cls", [VpwemPolicy, MailVpwemPolicy])
-def test_condition_layers_let_the_memory_rewrite_working_tokens_but_never_show_a_newer_frame(policy_cls):
-    policy = tiny_policy(policy_cls=policy_cls, condition_layers=1, condition_heads=2).eval()
-    denoiser = policy.model.denoiser
+@pytest.mark.parametrize("option", [dict(condition_layers=1, condition_heads=2), dict(memory_fusion="mlp")])
+def test_memory_can_rewrite_working_tokens_but_never_shows_a_newer_frame(policy_cls, option):
+    """Condition layers and memory fusion both let the memory reach the working-memory tokens."""
+    denoiser = tiny_policy(policy_cls=policy_cls, **option).eval().model.denoiser
     working, episodic = torch.randn(3, 2, 32), torch.randn(3, 2, 32)
     base = denoiser.encode_condition(working, episodic)  # (B, M + L, D): mem, mem, o_{t-1}, o_t
     newer = working.clone()
@@ -47,8 +48,12 @@ def test_condition_layers_let_the_memory_rewrite_working_tokens_but_never_show_a
     assert not torch.allclose(changed[:, 3], base[:, 3])
     other_memory = denoiser.encode_condition(working, episodic + 1.0)
     assert not torch.allclose(other_memory[:, 2:], base[:, 2:])  # the memory reaches the working tokens
-    # Off by default: the paper's denoiser, no extra weights.
-    assert tiny_policy(policy_cls=policy_cls).model.denoiser.condition_encoder is None
+    # Off by default: the paper's denoiser, no extra weights, working tokens independent of the memory.
+    plain = tiny_policy(policy_cls=policy_cls).model.denoiser
+    assert plain.condition_encoder is None and plain.memory_fusion is None
+    torch.testing.assert_close(
+        plain.encode_condition(working, episodic + 1.0)[:, 2:], plain.encode_condition(working, episodic)[:, 2:]
+    )
 
 
 @pytest.mark.parametrize("images", [False, True])
@@ -199,6 +204,10 @@ def test_config_rejects_bad_values():
         tiny_config(condition_layers=1, condition_heads=5)
     with pytest.raises(ValueError, match="condition_layers"):
         tiny_config(condition_layers=-1)
+    with pytest.raises(ValueError, match="memory_fusion"):
+        tiny_config(memory_fusion="film")
+    with pytest.raises(ValueError, match="memory_fusion='none'"):
+        tiny_config(memory_fusion="mlp", use_episodic_memory=False)
 
 
 def test_error_on_missing_camera():
@@ -322,6 +331,34 @@ def test_memory_batch_norm_reads_a_normalised_memory_and_is_off_by_default():
     torch.testing.assert_close(policy.episodic_memory, expected)  # what the denoiser reads
     with pytest.raises(ValueError, match="memory_norm"):
         tiny_policy(memory_norm="layer")
+
+
+def test_diffusion_loss_is_the_training_loss_without_auxiliary_losses():
+    policy = tiny_policy(memory_recall_weight=1.0).eval()  # eval: no memory dropout, so both paths match
+    batch = train_batch(policy)
+    torch.manual_seed(1)
+    total, info = policy(batch, reduction="none")  # (B,) diffusion + weighted recall
+    torch.manual_seed(1)
+    diffusion = policy.diffusion_loss(batch)  # (B,)
+    assert diffusion.shape == (4,)
+    torch.testing.assert_close(diffusion.mean().item(), info["loss"])
+    assert (total >= diffusion).all() and (total > diffusion).any()  # recall is 0 where nothing was pushed
+
+
+def test_memory_encoder_grad_trains_the_encoder_through_the_memory_without_changing_the_loss():
+    losses, gradients = [], []
+    for through_memory in (False, True):
+        policy = tiny_policy(memory_encoder_grad=through_memory).eval()  # same weights; eval: no memory dropout
+        batch = train_batch(policy, batch_size=8)
+        torch.manual_seed(1)
+        loss, _ = policy(batch)
+        loss.backward()
+        losses.append(loss.item())
+        gradients.append(policy.model.encoder.fuse[0].weight.grad.clone())
+    assert losses[0] == pytest.approx(losses[1], rel=1e-5)
+    assert not torch.allclose(gradients[0], gradients[1])  # the memory path adds to the encoder's gradient
+    with pytest.raises(ValueError, match="frozen_encoder_path"):
+        tiny_config(memory_encoder_grad=True, frozen_encoder_path="stage1")
 
 
 def test_the_recall_loss_is_off_by_default_and_trains_the_compressor_when_on():

@@ -11,7 +11,8 @@ Each *push* of a frame embedding o_tau does, for every batch row selected by ``m
 Cached tensors are detached: history reaches the present only through cached embeddings, not through
 back-propagation in time, unless training asks for truncated back-propagation through the last K replayed
 pushes (``forward(..., bptt_pushes=K)``), which is the only way a loss at the go step can teach earlier passes
-what to keep. Rows that are not pushed keep their caches and memory unchanged.
+what to keep. Frames given to ``forward`` with a gradient (the encoder learning through the memory) keep it in
+the last pass's observation cache. Rows that are not pushed keep their caches and memory unchanged.
 """
 
 from __future__ import annotations
@@ -187,13 +188,23 @@ class ContextualMemoryCompressor(nn.Module):
             for k in range(split, n_frames - 1):
                 state = self.push(state, frames[:, k], timesteps[:, k], valid[:, k], keep_graph=True)
         with record_function("vpwem.compressor_last_pass"):
-            last = valid[:, -1]
-            obs_cache, obs_valid = fifo_append(
-                state.obs_cache, state.obs_valid, self.stamp(frames[:, -1], timesteps[:, -1]).detach(), last
-            )
+            if frames.requires_grad:  # the same cache, rebuilt with graph: the loss reaches every cached frame
+                obs_cache, obs_valid = self.observation_cache(frames[:, first:], timesteps[:, first:], valid[:, first:])
+            else:
+                stamped = self.stamp(frames[:, -1], timesteps[:, -1]).detach()
+                obs_cache, obs_valid = fifo_append(state.obs_cache, state.obs_valid, stamped, valid[:, -1])
             # Rows with no push at all have empty caches here, so this pass yields their empty-memory output too.
             _, memory = self.compress(obs_cache, obs_valid, state.summaries, state.summary_valid, dropout=self.training)
         return memory
+
+    def observation_cache(self, frames: Tensor, timesteps: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+        """The observation cache after pushing ``frames`` (B, K, D) in order, without detaching them (the
+        values ``push`` caches). Returns (B, S, D) and its validity (B, S)."""
+        cache = frames.new_zeros(frames.shape[0], self.cache_size, self.dim)
+        cache_valid = torch.zeros(frames.shape[0], self.cache_size, dtype=torch.bool, device=frames.device)
+        for k in range(max(0, frames.shape[1] - self.cache_size), frames.shape[1]):  # older ones are evicted
+            cache, cache_valid = fifo_append(cache, cache_valid, self.stamp(frames[:, k], timesteps[:, k]), valid[:, k])
+        return cache, cache_valid
 
     # --- one pass through the blocks ---------------------------------------------------------------------
     def compress(

@@ -1,7 +1,8 @@
 """Chi-style causal transformer noise predictor with memory condition tokens.
 
 Condition tokens are ``[diffusion step, episodic memory x M, working memory x L]`` (M = 0 without episodic
-memory). Action tokens a_{t-L+1} .. a_{t+H-1} attend causally to each other and, through cross-attention,
+memory); with ``memory_fusion="mlp"`` every working-memory token first gets a residual MLP of itself and the
+whole memory. Action tokens a_{t-L+1} .. a_{t+H-1} attend causally to each other and, through cross-attention,
 to the step and memory tokens always and to working-memory frame j only if it is not newer than the action.
 The condition-token interface (``MemoryConditionedDenoiser``) is shared with ``mamba_denoiser``.
 """
@@ -43,10 +44,25 @@ class MemoryConditionedDenoiser(nn.Module):
     """
 
     def _build_condition_inputs(
-        self, dim: int, n_memory_tokens: int, n_obs_tokens: int, layers: int, heads: int, dropout: float
+        self,
+        dim: int,
+        n_memory_tokens: int,
+        n_obs_tokens: int,
+        layers: int,
+        heads: int,
+        dropout: float,
+        memory_fusion: str = "none",
     ) -> None:
         self.memory_in = nn.Linear(dim, dim) if n_memory_tokens > 0 else None
         self.obs_in = nn.Linear(dim, dim)
+        self.memory_fusion = None
+        if memory_fusion == "mlp":
+            if n_memory_tokens == 0:
+                raise ValueError("memory_fusion='mlp' mixes the episodic memory into the working memory: it needs memory tokens.")
+            # [frame, memory_1 .. memory_M] -> a residual on the frame token
+            self.memory_fusion = nn.Sequential(
+                nn.Linear((1 + n_memory_tokens) * dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
+            )
         self.condition_encoder = None
         if layers > 0:
             layer = nn.TransformerEncoderLayer(
@@ -60,10 +76,13 @@ class MemoryConditionedDenoiser(nn.Module):
 
         working (B, L, D); episodic (B, M, D) or None without episodic memory. Returns (B, M + L, D).
         """
+        if self.memory_in is not None and episodic is None:
+            raise ValueError("This denoiser was built with episodic memory; pass the memory tokens.")
+        if self.memory_fusion is not None:
+            memory = episodic.flatten(1).unsqueeze(1).expand(-1, working.shape[1], -1)  # (B, L, M * D)
+            working = working + self.memory_fusion(torch.cat([working, memory], dim=-1))  # frame j sees only itself
         tokens = [self.obs_in(working)]
         if self.memory_in is not None:
-            if episodic is None:
-                raise ValueError("This denoiser was built with episodic memory; pass the memory tokens.")
             tokens.insert(0, self.memory_in(episodic))
         condition = torch.cat(tokens, dim=1)
         if self.condition_encoder is not None:
@@ -85,13 +104,16 @@ class CausalTransformerDenoiser(MemoryConditionedDenoiser):
         attn_dropout: float,
         condition_layers: int = 0,
         condition_heads: int = 4,
+        memory_fusion: str = "none",
     ):
         super().__init__()
         self.n_memory_tokens = n_memory_tokens
         self.action_in = nn.Linear(action_dim, dim)
         self.action_pos = nn.Parameter(torch.zeros(1, n_action_tokens, dim))
         self.step_embedding = DiffusionSinusoidalPosEmb(dim)
-        self._build_condition_inputs(dim, n_memory_tokens, n_obs_tokens, condition_layers, condition_heads, attn_dropout)
+        self._build_condition_inputs(
+            dim, n_memory_tokens, n_obs_tokens, condition_layers, condition_heads, attn_dropout, memory_fusion
+        )
         self.cond_pos = nn.Parameter(torch.zeros(1, 1 + n_memory_tokens + n_obs_tokens, dim))
         self.cond_mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim))
         self.embed_dropout = nn.Dropout(dropout)

@@ -44,6 +44,7 @@ class MambaDenoiser(MemoryConditionedDenoiser):
         backend: str,
         condition_layers: int = 0,
         condition_heads: int = 4,
+        memory_fusion: str = "none",
     ):
         super().__init__()
         self.n_action_tokens = n_action_tokens
@@ -53,7 +54,9 @@ class MambaDenoiser(MemoryConditionedDenoiser):
         self.step_embedding = nn.Sequential(
             DiffusionSinusoidalPosEmb(dim), nn.Linear(dim, 2 * dim), nn.Mish(), nn.Linear(2 * dim, dim)
         )
-        self._build_condition_inputs(dim, n_memory_tokens, n_obs_tokens, condition_layers, condition_heads, dropout)
+        self._build_condition_inputs(
+            dim, n_memory_tokens, n_obs_tokens, condition_layers, condition_heads, dropout, memory_fusion
+        )
         self.pos = nn.Parameter(torch.zeros(1, 1 + n_memory_tokens + n_obs_tokens + n_action_tokens, dim))
         self.embed_dropout = nn.Dropout(dropout)
         self.out_norm = nn.LayerNorm(dim)

@@ -20,6 +20,7 @@ HISTORY_SAMPLINGS = ("strided", "dense")
 LONG_EPISODE_MODES = ("warn", "reset", "error")
 RECALL_TARGETS = ("frame", "residual")
 MEMORY_NORMS = ("none", "batch")
+MEMORY_FUSIONS = ("none", "mlp")
 NOISE_SCHEDULERS = ("DDPM", "DDIM")
 # History that stock `lerobot-train` fetches per end-to-end sample when `max_history_frames` is None: it builds
 # the dataset's delta windows before the policy sees the dataset, so it cannot know the longest episode.
@@ -120,6 +121,11 @@ class MemoryPolicyConfig(PreTrainedConfig):
     # inference), so the part of the memory that differs between episodes reaches the denoiser at unit scale
     # however small it starts next to the memory's shared constant part.
     memory_norm: str = "none"
+    # Train the observation encoder through the episodic memory too (False = the paper: memory frames are
+    # encoded without gradient, so nothing teaches the encoder to keep a feature that matters only later, e.g.
+    # a cue colour that no action during the cue depends on). The last compressor pass then back-propagates into
+    # every frame in its observation cache; costs an encoder backward pass per pushed frame.
+    memory_encoder_grad: bool = False
 
     # --- Denoiser input ---------------------------------------------------------------------------
     denoiser_dropout: float = 0.1  # dropout of the denoiser's input token embeddings (any denoiser)
@@ -130,6 +136,11 @@ class MemoryPolicyConfig(PreTrainedConfig):
     # tokens see only the memory, working frame j sees the memory and frames <= j.
     condition_layers: int = 0
     condition_heads: int = 4
+    # How the episodic memory reaches the working-memory tokens. "none": only through the denoiser's attention
+    # (the paper). "mlp": every working-memory token also gets a residual MLP of [itself, all M memory tokens],
+    # so a feature that needs both at once ("the position of the cube of the remembered colour") is one MLP
+    # away, as it is when the cue is part of the observation, instead of a composition across attention layers.
+    memory_fusion: str = "none"
 
     # --- Past-token prediction (DP-PTP, Torne et al.) ----------------------------------------------
     # Every predicted sequence starts with the L-1 past actions a_{t-L+1}..a_{t-1}, and they are in the loss
@@ -206,6 +217,17 @@ class MemoryPolicyConfig(PreTrainedConfig):
         _choice("on_long_episode", self.on_long_episode, LONG_EPISODE_MODES)
         _choice("memory_recall_target", self.memory_recall_target, RECALL_TARGETS)
         _choice("memory_norm", self.memory_norm, MEMORY_NORMS)
+        _choice("memory_fusion", self.memory_fusion, MEMORY_FUSIONS)
+        _require(
+            not (self.memory_encoder_grad and self.frozen_encoder_path is not None),
+            "`memory_encoder_grad` trains the encoder through the memory, but `frozen_encoder_path` freezes it: "
+            "unset one of them.",
+        )
+        _require(
+            self.memory_fusion == "none" or self.use_episodic_memory,
+            f"`memory_fusion={self.memory_fusion!r}` mixes the episodic memory into the working memory; "
+            "set `memory_fusion='none'` when `use_episodic_memory=false`.",
+        )
         _choice("noise_scheduler_type", self.noise_scheduler_type, NOISE_SCHEDULERS)
         _choice("prediction_type", self.prediction_type, ("epsilon", "sample"))
         _require(0.0 <= self.memory_dropout < 1.0, f"`memory_dropout` must be in [0, 1), got {self.memory_dropout}.")

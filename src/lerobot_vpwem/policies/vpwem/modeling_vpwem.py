@@ -9,6 +9,7 @@ per batch row and pushes the same frames at the same episode indices, one frame 
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from collections import deque
 from dataclasses import dataclass
@@ -97,6 +98,7 @@ class VpwemModel(nn.Module):
             dim=config.dim_model,
             condition_layers=config.condition_layers,
             condition_heads=config.condition_heads,
+            memory_fusion=config.memory_fusion,
         )
 
     def train(self, mode: bool = True) -> VpwemModel:
@@ -268,11 +270,7 @@ class VpwemPolicy(PreTrainedPolicy):
         data = prepare_training_batch(batch, self.config, self.model.encoder.input_keys, check_finite=not self._scanned)
         self._scanned = True
         history = self._encode_history(data)
-        episodic = self._drop_memory(self.model.normalize_memory(history.episodic))
-        loss = self._diffusion_loss(data.action, history.working, episodic)  # (B, T_a, A)
-        weight = self._loss_weight(data, loss)
-        per_sample = (loss * weight).sum(dim=(1, 2)) / weight.sum(dim=(1, 2)).clamp(min=1)
-        total = (loss * weight).sum() / weight.sum().clamp(min=1)
+        per_sample, total = self._denoising_loss(data, history)
         info = history.info
         info["loss"] = per_sample.mean().item()
         if history.recall is not None:  # (B,) auxiliary recall error, 0 for samples that pushed nothing
@@ -282,6 +280,21 @@ class VpwemPolicy(PreTrainedPolicy):
         if reduction == "none":
             return per_sample, info
         return total, info
+
+    def diffusion_loss(self, batch: dict[str, Tensor]) -> Tensor:
+        """(B,) diffusion loss of each sample of a LeRobot training batch, without the auxiliary losses (and,
+        in eval mode, without memory dropout): the part of the loss that reading the memory can lower."""
+        data = prepare_training_batch(batch, self.config, self.model.encoder.input_keys, check_finite=True)
+        return self._denoising_loss(data, self._encode_history(data))[0]
+
+    def _denoising_loss(self, data: TrainingBatch, history: EncodedHistory) -> tuple[Tensor, Tensor]:
+        """Padding-masked diffusion loss per sample (B,) and over the batch (a scalar)."""
+        episodic = self._drop_memory(self.model.normalize_memory(history.episodic))
+        loss = self._diffusion_loss(data.action, history.working, episodic)  # (B, T_a, A)
+        weight = self._loss_weight(data, loss)
+        per_sample = (loss * weight).sum(dim=(1, 2)) / weight.sum(dim=(1, 2)).clamp(min=1)
+        total = (loss * weight).sum() / weight.sum().clamp(min=1)
+        return per_sample, total
 
     def encode_history(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None, dict]:
         """Working memory (B, L, D) and episodic memory (B, M, D) (None when off) of a LeRobot training batch."""
@@ -312,8 +325,9 @@ class VpwemPolicy(PreTrainedPolicy):
             return EncodedHistory(working, None, {}, None)
 
         frames = self._memory_schedule(data.frame_index, config.delta_window_history)
-        # cached frames are detached anyway: no graph through the encoder
-        with torch.no_grad(), record_function("vpwem.encode_memory_frames"):
+        # The paper encodes memory frames without gradient; memory_encoder_grad lets the loss reach them.
+        grad = contextlib.nullcontext() if config.memory_encoder_grad else torch.no_grad()
+        with grad, record_function("vpwem.encode_memory_frames"):
             memory_frames = self._encode_memory_frames(history, frames.positions, frames.valid)
         return self._compress(working, memory_frames, frames)
 
