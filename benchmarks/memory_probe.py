@@ -118,13 +118,17 @@ def main(argv: list[str] | None = None) -> int:
     )
     result["setup"] = {"policy_path": str(args.policy_path), "env": env_kwargs, **{
         k: getattr(args, k) for k in ("episodes_per_target", "hold_still", "seed")}}
-    report = table(result)
-    print(report)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "probe.json").write_text(json.dumps(result, indent=2))
-    (args.out / "probe.md").write_text(f"`python benchmarks/memory_probe.py {' '.join(argv or sys.argv[1:])}`\n\n{report}\n")
-    print(f"probe: {args.out / 'probe.json'}, {args.out / 'probe.md'}")
+    write_probe(args.out, f"python benchmarks/memory_probe.py {' '.join(argv or sys.argv[1:])}", result, table(result))
     return 0
+
+
+def write_probe(out: Path, command: str, result: dict, report: str) -> None:
+    """Print ``report`` and write ``out``/probe.json (``result``) and probe.md (the command, then the report)."""
+    print(report)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "probe.json").write_text(json.dumps(result, indent=2))
+    (out / "probe.md").write_text(f"`{command}`\n\n{report}\n")
+    print(f"probe: {out / 'probe.json'}, {out / 'probe.md'}")
 
 
 if __name__ == "__main__":

@@ -12,9 +12,9 @@ Tasks (non-privileged state observation unless noted; see ``lerobot_vpwem/envs/m
 
 Variants: ``DP-VPWEM`` (recurrent summary cache, the default), ``DP-VPWEM (input cache)`` (the reference
 code's finite receptive field, on the long-delay tasks) and ``DP (memory off)``, all with the same denoiser,
-size, data and step budget; and the memory fixes under test (``MEMORY_FIXES``, docs/memory_sweep.md):
-``DP-VPWEM memory batch-norm``, ``... condition layers``, ``... memory batch-norm + recall``,
-``... + residual recall`` and ``... + recall + condition layers`` (``--variants`` picks rows). Every run is
+size, data and step budget; and the memory fixes under test (``MEMORY_FIXES``, one row per hypothesis of
+docs/memory_sweep.md, e.g. ``DP-VPWEM memory batch-norm + recall + memory fusion + encoder grad``;
+``--variants`` picks rows). Every run is
 ``lerobot-vpwem-train`` (the same losses as ``lerobot-train``, ~3x faster here; ``--trainer`` picks another)
 then ``lerobot-eval`` on env seeds disjoint from the demos'. Success is the strict rule (``info["is_success"]``): the arm ends at rest on the cued cube and
 never rested on another; chance is 1/3.

@@ -12,7 +12,8 @@ means over the mean norm), how well the cued colour can be read from
 - ``working``: the working memory (L frames; after the cue it should be at chance);
 - ``memory``: the episodic memory as the denoiser reads it (after ``memory_norm``);
 - ``condition``: the working-memory condition tokens as the denoiser reads them: with
-  ``condition_layers > 0`` the memory can rewrite them, otherwise they equal ``working`` up to a linear map.
+  ``condition_layers > 0`` or ``memory_fusion="mlp"`` the memory can rewrite them, otherwise they equal
+  ``working`` up to a linear map.
 
 ``--frame-loss-episodes N`` also measures the diffusion loss at every episode frame t on the last N demos
 (``noise_draws`` draws of noise and diffusion step per sample, seeded by t, so two checkpoints of one dataset
@@ -34,7 +35,6 @@ Prints a table and writes ``--out``/probe.json and probe.md.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -43,7 +43,7 @@ from checkpoints import load_policy
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.utils.constants import OBS_ENV_STATE
-from memory_probe import separation
+from memory_probe import separation, write_probe
 from torch.utils.data import default_collate
 
 
@@ -176,13 +176,9 @@ def main(argv: list[str] | None = None) -> int:
     if losses:
         report += f"\n\nDiffusion loss per frame, last {args.frame_loss_episodes} demos, {args.noise_draws} draws:\n\n"
         report += frame_loss_table(losses)
-    print(report)
-    args.out.mkdir(parents=True, exist_ok=True)
     command = f"python benchmarks/mikasa_memory_probe.py {' '.join(argv or sys.argv[1:])}"
     result = {"command": command, "rows": rows, "replay_max_relative_difference": gap, "frame_loss": losses}
-    (args.out / "probe.json").write_text(json.dumps(result, indent=2))
-    (args.out / "probe.md").write_text(f"`{command}`\n\n{report}\n")
-    print(f"probe: {args.out / 'probe.json'}, {args.out / 'probe.md'}")
+    write_probe(args.out, command, result, report)
     return 0
 
 
