@@ -63,6 +63,22 @@ HYPOTHESES = [
     # pushes, all of them before the go step at delay 100).
     Variant("DP-VPWEM memory batch-norm + BPTT 20", ("--policy.memory_norm=batch", "--policy.compressor_bptt_pushes=20")),
     Variant("MaIL-VPWEM memory batch-norm", ("--policy.memory_norm=batch",), policy_type="mail_vpwem"),
+    Variant(
+        "MaIL-VPWEM memory batch-norm + encoder grad",
+        ("--policy.memory_norm=batch", "--policy.memory_encoder_grad=true"),
+        policy_type="mail_vpwem",
+    ),
+    # The loss reaches the encoder through the memory (memory frames encoded with grad): on MIKASA stock the
+    # encoder otherwise never learns to keep a cue whose frames carry no action signal (docs/memory_sweep.md).
+    Variant(
+        "DP-VPWEM memory batch-norm + encoder grad", ("--policy.memory_norm=batch", "--policy.memory_encoder_grad=true")
+    ),
+    # At delay 100 the cue frame has left the observation cache: with BPTT the loss reaches it (and the encoder)
+    # through the replayed pushes.
+    Variant(
+        "DP-VPWEM memory batch-norm + encoder grad + BPTT 20",
+        ("--policy.memory_norm=batch", "--policy.memory_encoder_grad=true", "--policy.compressor_bptt_pushes=20"),
+    ),
     # A training signal for keeping every pushed frame: reconstruct a random pushed frame from the memory
     # (nn/recall.py), alone and with the gradient through the recurrence.
     Variant("DP-VPWEM memory batch-norm + recall", ("--policy.memory_norm=batch", "--policy.memory_recall_weight=1")),

@@ -183,6 +183,20 @@ def test_frames_with_a_gradient_keep_it_in_the_last_pass_cache_only():
     assert reached.tolist() == [[False, False, True, True, True, True], [False, False, False, True, True, True]]
 
 
+def test_bptt_pushes_carry_the_frames_gradient_through_the_recurrence():
+    """With BPTT over the last K passes, a frame pushed in one of them reaches the loss through the summaries
+    even after it left the observation cache (8 pushes, S = 4, K = 6: frames 1-3 only through the recurrence);
+    the prefix frame does not, and the memory is unchanged."""
+    compressor = make_compressor()
+    frames, timesteps, valid = torch.randn(2, 8, DIM), torch.arange(8).expand(2, -1), torch.ones(2, 8, dtype=torch.bool)
+    trained = frames.clone().requires_grad_(True)
+    memory = compressor(trained, timesteps, valid, bptt_pushes=6)
+    torch.testing.assert_close(memory, compressor(frames, timesteps, valid))
+    memory.square().sum().backward()
+    reached = trained.grad.abs().sum(dim=-1) > 0  # (B, K)
+    assert reached.tolist() == [[False] + [True] * 7] * 2
+
+
 def test_the_recall_loss_reads_only_pushed_frames_and_is_zero_without_a_push():
     from lerobot_vpwem.nn.recall import MemoryRecallHead
 

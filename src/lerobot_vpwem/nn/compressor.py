@@ -1,7 +1,7 @@
 """Contextual memory compressor: folds frames that leave the working window into M episodic-memory tokens.
 
 Each *push* of a frame embedding o_tau does, for every batch row selected by ``mask``:
-1. append f_tau = (o_tau + PE(tau)).detach() to the observation cache (FIFO, S entries);
+1. append f_tau = LN(o_tau) + PE(tau) (detached) to the observation cache (FIFO, S entries);
 2. run the N blocks: block n self-attends over [its summary cache, current queries], cross-attends over the
    observation cache, then an FFN (pre-LN residuals); the first block's queries are learned;
 3. append each block's output ("output" mode, a true recurrence) or input ("input" mode, the reference
@@ -12,7 +12,7 @@ Cached tensors are detached: history reaches the present only through cached emb
 back-propagation in time, unless training asks for truncated back-propagation through the last K replayed
 pushes (``forward(..., bptt_pushes=K)``), which is the only way a loss at the go step can teach earlier passes
 what to keep. Frames given to ``forward`` with a gradient (the encoder learning through the memory) keep it in
-the last pass's observation cache. Rows that are not pushed keep their caches and memory unchanged.
+the last pass's observation cache and in the K replayed pushes. Rows that are not pushed keep their caches and memory unchanged.
 """
 
 from __future__ import annotations
@@ -154,8 +154,12 @@ class ContextualMemoryCompressor(nn.Module):
     ) -> CompressorState:
         """Push one frame per row. frames (B, D) working-memory embeddings leaving the window; timesteps (B,)
         their episode frame index; mask (B,) bool selects the rows that push. ``keep_graph`` (training only)
-        caches the blocks' outputs without detaching them, so a later loss reaches this pass's weights."""
-        obs_cache, obs_valid = fifo_append(state.obs_cache, state.obs_valid, self.stamp(frames, timesteps).detach(), mask)
+        caches the blocks' outputs and the pushed frame without detaching them, so a later loss reaches this
+        pass's weights and, when ``frames`` require grad, the encoder that produced them."""
+        stamped = self.stamp(frames, timesteps)
+        obs_cache, obs_valid = fifo_append(
+            state.obs_cache, state.obs_valid, stamped if keep_graph else stamped.detach(), mask
+        )
         cached, memory = self.compress(obs_cache, obs_valid, state.summaries, state.summary_valid)
         cached = cached if keep_graph else cached.detach()
         summaries, summary_valid = fifo_append(state.summaries, state.summary_valid, cached, mask, slot_dim=2)

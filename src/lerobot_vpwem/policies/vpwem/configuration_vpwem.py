@@ -124,7 +124,8 @@ class MemoryPolicyConfig(PreTrainedConfig):
     # Train the observation encoder through the episodic memory too (False = the paper: memory frames are
     # encoded without gradient, so nothing teaches the encoder to keep a feature that matters only later, e.g.
     # a cue colour that no action during the cue depends on). The last compressor pass then back-propagates into
-    # every frame in its observation cache; costs an encoder backward pass per pushed frame.
+    # every frame in its observation cache, and with `compressor_bptt_pushes` = K into the frames of the K
+    # replayed pushes too (a cue that has left the cache); costs an encoder backward pass per such frame.
     memory_encoder_grad: bool = False
 
     # --- Denoiser input ---------------------------------------------------------------------------
