@@ -47,6 +47,7 @@ BUDGETS = {
     "quick": Budget(episodes=60, steps=1500, batch_size=32, seeds=SEEDS, eval_episodes=50),
 }
 MEMORY_OFF = ("--policy.use_episodic_memory=false",)
+BN_ENCODER_GRAD = ("--policy.memory_norm=batch", "--policy.memory_encoder_grad=true")
 HYPOTHESES = [
     Variant("DP-VPWEM"),  # the default configuration of the CueRecall baselines table
     Variant("DP (memory off)", MEMORY_OFF),
@@ -63,21 +64,14 @@ HYPOTHESES = [
     # pushes, all of them before the go step at delay 100).
     Variant("DP-VPWEM memory batch-norm + BPTT 20", ("--policy.memory_norm=batch", "--policy.compressor_bptt_pushes=20")),
     Variant("MaIL-VPWEM memory batch-norm", ("--policy.memory_norm=batch",), policy_type="mail_vpwem"),
-    Variant(
-        "MaIL-VPWEM memory batch-norm + encoder grad",
-        ("--policy.memory_norm=batch", "--policy.memory_encoder_grad=true"),
-        policy_type="mail_vpwem",
-    ),
     # The loss reaches the encoder through the memory (memory frames encoded with grad): on MIKASA stock the
     # encoder otherwise never learns to keep a cue whose frames carry no action signal (docs/memory_sweep.md).
-    Variant(
-        "DP-VPWEM memory batch-norm + encoder grad", ("--policy.memory_norm=batch", "--policy.memory_encoder_grad=true")
-    ),
+    Variant("DP-VPWEM memory batch-norm + encoder grad", BN_ENCODER_GRAD),
+    Variant("MaIL-VPWEM memory batch-norm + encoder grad", BN_ENCODER_GRAD, policy_type="mail_vpwem"),
     # At delay 100 the cue frame has left the observation cache: with BPTT the loss reaches it (and the encoder)
     # through the replayed pushes.
     Variant(
-        "DP-VPWEM memory batch-norm + encoder grad + BPTT 20",
-        ("--policy.memory_norm=batch", "--policy.memory_encoder_grad=true", "--policy.compressor_bptt_pushes=20"),
+        "DP-VPWEM memory batch-norm + encoder grad + BPTT 20", (*BN_ENCODER_GRAD, "--policy.compressor_bptt_pushes=20")
     ),
     # A training signal for keeping every pushed frame: reconstruct a random pushed frame from the memory
     # (nn/recall.py), alone and with the gradient through the recurrence.

@@ -12,7 +12,8 @@ Cached tensors are detached: history reaches the present only through cached emb
 back-propagation in time, unless training asks for truncated back-propagation through the last K replayed
 pushes (``forward(..., bptt_pushes=K)``), which is the only way a loss at the go step can teach earlier passes
 what to keep. Frames given to ``forward`` with a gradient (the encoder learning through the memory) keep it in
-the last pass's observation cache and in the K replayed pushes. Rows that are not pushed keep their caches and memory unchanged.
+the last pass's observation cache and in the K replayed pushes. Rows that are not pushed keep their caches and
+memory unchanged.
 """
 
 from __future__ import annotations
