@@ -27,7 +27,7 @@ import baselines
 import runner
 from runner import Budget, Task, Variant
 
-from presets import CUE_RECALL_CPU_FLAGS
+from presets import CUE_RECALL_CPU_FLAGS, PAPER_MEMORY_FLAGS
 
 BUDGETS = {
     "smoke": Budget(episodes=3, steps=4, batch_size=4, seeds=(1,), eval_episodes=2),
@@ -60,7 +60,7 @@ BENCHMARK = runner.Benchmark(
     budgets=BUDGETS,
     tasks={TASK.name: TASK},
     variants={TASK.name: [*baselines.ROWS_WITHOUT_DIFFUSION, NO_MEMORY_DROPOUT]},
-    base_flags=CUE_RECALL_CPU_FLAGS,
+    base_flags=(*CUE_RECALL_CPU_FLAGS, *PAPER_MEMORY_FLAGS),
     chance=1 / 3,
 )
 

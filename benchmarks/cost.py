@@ -35,6 +35,7 @@ import torch
 from train_speed import step_times
 
 from lerobot_cli import BIN, machine
+from presets import PAPER_MEMORY_FLAGS
 
 RATIO = 20
 BASE = (
@@ -43,6 +44,7 @@ BASE = (
     "--policy.num_train_timesteps=50",
     "--policy.n_action_steps=8",
     f"--policy.subsample_ratio={RATIO}",
+    *PAPER_MEMORY_FLAGS,
 )
 MEMORY_OFF = ("--policy.use_episodic_memory=false",)
 

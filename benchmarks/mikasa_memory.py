@@ -34,6 +34,8 @@ from pathlib import Path
 import runner
 from runner import Budget, Task, Variant
 
+from presets import PAPER_MEMORY_FLAGS, VPWEM_BN, VPWEM_BN_ENCODER_GRAD
+
 BUDGETS = {
     # A check that every stage runs (the tests use it); its numbers mean nothing. 10 diffusion steps
     # (both LeRobot's diffusion and VPWEM read `num_train_timesteps`) keep its evaluations short.
@@ -65,6 +67,7 @@ BASE_FLAGS = (
     "--policy.optimizer_lr=1e-3",
     "--policy.scheduler_warmup_steps=100",
     "--policy.ema_decay=0.995",
+    *PAPER_MEMORY_FLAGS,
 )
 
 
@@ -107,8 +110,6 @@ TASKS = {
 VPWEM = Variant("DP-VPWEM")
 INPUT_CACHE = Variant("DP-VPWEM (input cache)", ("--policy.summary_cache_mode=input",))
 MEMORY_OFF = Variant("DP (memory off)", ("--policy.use_episodic_memory=false",))
-# The CueRecall seed sweep's fix for the bifurcation (docs/memory_sweep.md): memory used on 9 of 10 seeds.
-VPWEM_BN = Variant("DP-VPWEM memory batch-norm", ("--policy.memory_norm=batch",))
 # The cue says which of the cubes that the working memory shows is the target: let the memory rewrite the
 # working-memory tokens before the denoiser reads them (Chi's condition encoder), as the state MLP does with
 # the cue in the upper bound.
@@ -135,9 +136,6 @@ VPWEM_RECALL_FUSION = Variant(
 VPWEM_ENCODER_GRAD = Variant(
     "DP-VPWEM memory batch-norm + recall + memory fusion + encoder grad",
     (*VPWEM_RECALL_FUSION.flags, "--policy.memory_encoder_grad=true"),
-)
-VPWEM_BN_ENCODER_GRAD = Variant(
-    "DP-VPWEM memory batch-norm + encoder grad", (*VPWEM_BN.flags, "--policy.memory_encoder_grad=true")
 )
 DELAY_TASKS = ("gap5", "gap30", "gap100", "gap300", "long")
 MEMORY_FIXES = [

@@ -1,6 +1,7 @@
 """Seed sweep on CueRecall (delay 38 / 100): does VPWEM learn to use its memory on every training seed?
 
-Trains K seeds of each hypothesis (a ``Variant``: one change against the default DP-VPWEM) with the shared
+Trains K seeds of each hypothesis (a ``Variant``: one change against the paper's DP-VPWEM, ``PAPER_MEMORY_FLAGS``;
+the policy's defaults are the "memory batch-norm + encoder grad" row, which made memory use reliable) with the shared
 runner (``lerobot-vpwem-train`` by default: same losses as ``lerobot-train``, several times faster here),
 evaluates each with ``lerobot-eval`` on env seeds 10000+, and probes each final checkpoint with
 ``memory_probe.probe`` before it is deleted: the target accuracy from the episodic memory and the cue shift
@@ -31,7 +32,14 @@ from memory_probe import load_memory_policy, probe
 from runner import Budget, Task, Variant
 
 from lerobot_cli import EVAL_SEED, mean_std
-from presets import CUE_RECALL_CPU_FLAGS
+from presets import (
+    BN_ENCODER_GRAD,
+    CUE_RECALL_CPU_FLAGS,
+    MEMORY_BATCH_NORM,
+    PAPER_MEMORY_FLAGS,
+    VPWEM_BN,
+    VPWEM_BN_ENCODER_GRAD,
+)
 
 SEEDS = tuple(range(1, 11))
 # The same task with the go step 100 frames after the cue (episodes of 112 frames, the whole history kept).
@@ -47,43 +55,50 @@ BUDGETS = {
     "quick": Budget(episodes=60, steps=1500, batch_size=32, seeds=SEEDS, eval_episodes=50),
 }
 MEMORY_OFF = ("--policy.use_episodic_memory=false",)
-BN_ENCODER_GRAD = ("--policy.memory_norm=batch", "--policy.memory_encoder_grad=true")
 HYPOTHESES = [
-    Variant("DP-VPWEM"),  # the default configuration of the CueRecall baselines table
+    Variant("DP-VPWEM"),  # the paper's recipe, as in the CueRecall baselines table
     Variant("DP (memory off)", MEMORY_OFF),
     # The cue moves a failing run's memory by ~1 % of its norm: normalise the memory over the batch.
-    Variant("DP-VPWEM memory batch-norm", ("--policy.memory_norm=batch",)),
+    VPWEM_BN,
     # The encoder frozen after a memory-off stage 1 of the same seed; stage 2 trains compressor + denoiser.
     Variant("DP-VPWEM two-stage", stage1_flags=MEMORY_OFF),
     Variant("DP-VPWEM compressor lr x10", ("--policy.compressor_lr_scale=10",)),
     # Delay 100 pushes 20 frames before the go step: with S = 8 the cue frame has left the observation cache
     # and survives only through the recurrent summary caches. A cache that holds every push tests whether
     # that recurrence is what fails (not a fix: S must not have to grow with the delay).
-    Variant("DP-VPWEM memory batch-norm + cache 24", ("--policy.memory_norm=batch", "--policy.cache_size=24")),
+    Variant("DP-VPWEM memory batch-norm + cache 24", (*MEMORY_BATCH_NORM, "--policy.cache_size=24")),
     # The general alternative: a training signal through the recurrence (truncated BPTT over 20 replayed
     # pushes, all of them before the go step at delay 100).
-    Variant("DP-VPWEM memory batch-norm + BPTT 20", ("--policy.memory_norm=batch", "--policy.compressor_bptt_pushes=20")),
-    Variant("MaIL-VPWEM memory batch-norm", ("--policy.memory_norm=batch",), policy_type="mail_vpwem"),
+    Variant("DP-VPWEM memory batch-norm + BPTT 20", (*MEMORY_BATCH_NORM, "--policy.compressor_bptt_pushes=20")),
+    Variant("MaIL-VPWEM memory batch-norm", MEMORY_BATCH_NORM, policy_type="mail_vpwem"),
     # The loss reaches the encoder through the memory (memory frames encoded with grad): on MIKASA stock the
     # encoder otherwise never learns to keep a cue whose frames carry no action signal (docs/memory_sweep.md).
-    Variant("DP-VPWEM memory batch-norm + encoder grad", BN_ENCODER_GRAD),
+    # The DP-VPWEM row is what `--policy.type=vpwem` trains with no flags (`memory_encoder_grad` unset: on).
+    VPWEM_BN_ENCODER_GRAD,
     Variant("MaIL-VPWEM memory batch-norm + encoder grad", BN_ENCODER_GRAD, policy_type="mail_vpwem"),
     # At delay 100 the cue frame has left the observation cache: with BPTT the loss reaches it (and the encoder)
     # through the replayed pushes.
     Variant(
         "DP-VPWEM memory batch-norm + encoder grad + BPTT 20", (*BN_ENCODER_GRAD, "--policy.compressor_bptt_pushes=20")
     ),
+    # A memory write path that keeps what it wrote: each pass starts from the previous pass's memory tokens
+    # (`memory_carry`), so the cue needs no re-selection by attention at every push to reach the go step.
+    Variant("DP-VPWEM memory batch-norm + encoder grad + carry", (*BN_ENCODER_GRAD, "--policy.memory_carry=true")),
+    Variant(
+        "DP-VPWEM memory batch-norm + encoder grad + carry + BPTT 20",
+        (*BN_ENCODER_GRAD, "--policy.memory_carry=true", "--policy.compressor_bptt_pushes=20"),
+    ),
     # A training signal for keeping every pushed frame: reconstruct a random pushed frame from the memory
     # (nn/recall.py), alone and with the gradient through the recurrence.
-    Variant("DP-VPWEM memory batch-norm + recall", ("--policy.memory_norm=batch", "--policy.memory_recall_weight=1")),
+    Variant("DP-VPWEM memory batch-norm + recall", (*MEMORY_BATCH_NORM, "--policy.memory_recall_weight=1")),
     Variant(
         "DP-VPWEM memory batch-norm + recall + BPTT 20",
-        ("--policy.memory_norm=batch", "--policy.memory_recall_weight=1", "--policy.compressor_bptt_pushes=20"),
+        (*MEMORY_BATCH_NORM, "--policy.memory_recall_weight=1", "--policy.compressor_bptt_pushes=20"),
     ),
     # Recall only what a time-only prior cannot predict (the part of a frame that differs between episodes).
     Variant(
         "DP-VPWEM memory batch-norm + residual recall",
-        ("--policy.memory_norm=batch", "--policy.memory_recall_weight=1", "--policy.memory_recall_target=residual"),
+        (*MEMORY_BATCH_NORM, "--policy.memory_recall_weight=1", "--policy.memory_recall_target=residual"),
     ),
 ]
 PROBE_EPISODES_PER_TARGET = 10
@@ -107,7 +122,7 @@ BENCHMARK = runner.Benchmark(
     budgets=BUDGETS,
     tasks=TASKS,
     variants={name: HYPOTHESES for name in TASKS},
-    base_flags=CUE_RECALL_CPU_FLAGS,
+    base_flags=(*CUE_RECALL_CPU_FLAGS, *PAPER_MEMORY_FLAGS),
     chance=1 / 3,
     after_eval=probe_memory,
     trainer="lerobot-vpwem-train",

@@ -43,7 +43,7 @@ CONFIGS: dict[str, tuple[Task, Budget, tuple[str, ...]]] = {
     "cue_recall_delay38": (
         baselines_cue_recall.TASK,
         baselines_cue_recall.BUDGETS["quick"],
-        baselines_cue_recall.CUE_RECALL_CPU_FLAGS,
+        baselines_cue_recall.BENCHMARK.base_flags,
     ),
 }
 ENTRY_POINTS = ("lerobot-train", "lerobot-vpwem-train")

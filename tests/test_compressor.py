@@ -8,9 +8,11 @@ from lerobot_vpwem.nn.compressor import ContextualMemoryCompressor, fifo_append
 DIM, TOKENS, CACHE, LAYERS = 16, 2, 4, 2
 
 
-def make_compressor(mode="output", seed=0):
+def make_compressor(mode="output", seed=0, carry=False):
     torch.manual_seed(seed)
-    return ContextualMemoryCompressor(DIM, LAYERS, TOKENS, CACHE, heads=2, dropout=0.0, cache_mode=mode).eval()
+    return ContextualMemoryCompressor(
+        DIM, LAYERS, TOKENS, CACHE, heads=2, dropout=0.0, cache_mode=mode, carry=carry
+    ).eval()
 
 
 def unroll(compressor, frames, timesteps=None):
@@ -122,6 +124,38 @@ def test_receptive_field_recurrence_vs_input_cache(mode, survives):
     assert (difference > 1e-4) is survives, difference
     # Both variants see frame 0 while it is in the caches.
     assert (base[0] - moved[0]).abs().max() > 1e-3
+
+
+def test_carry_feeds_the_previous_output_to_the_next_pass():
+    """With every block's updates switched off, a pass returns its queries: without carry a constant, with carry
+    the learned queries plus the previous pass's output, so the first push's frame reaches every later memory."""
+    memories = {}
+    for carry in (False, True):
+        compressor = make_compressor(carry=carry)
+        with torch.no_grad():
+            for block in compressor.blocks:
+                for layer in (block.self_attn.out_proj, block.cross_attn.out_proj, block.ffn_out):
+                    layer.weight.zero_()
+                    layer.bias.zero_()
+            compressor.blocks[0].cross_attn.out_proj.weight.normal_()  # only block 1 reads frames
+        frames = torch.randn(2, 3 * CACHE, DIM)
+        frames[1, 1:] = frames[0, 1:]  # the rows differ only in the first pushed frame
+        _, memories[carry] = unroll(compressor, frames)
+    for carry, expected in ((False, False), (True, True)):
+        last = memories[carry][-1]
+        assert bool((last[0] - last[1]).abs().max() > 1e-4) is expected  # frame 0 left the cache 2*S pushes ago
+    with pytest.raises(ValueError, match="cache_mode='output'"):
+        make_compressor("input", carry=True)
+
+
+def test_carry_forward_matches_step_by_step_pushes():
+    compressor = make_compressor(carry=True)
+    frames, valid = torch.randn(2, 7, DIM), torch.tensor([[True] * 7, [False] * 3 + [True] * 4])
+    timesteps = torch.arange(7).expand(2, -1)
+    memory = compressor(frames, timesteps, valid, bptt_pushes=2)
+    _, full = unroll(compressor, frames[:1])
+    _, short = unroll(compressor, frames[1:, 3:], timesteps[1:, 3:])
+    torch.testing.assert_close(memory, torch.cat([full[-1], short[-1]]))
 
 
 def test_input_cache_receptive_field_is_n_times_s():

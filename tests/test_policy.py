@@ -7,7 +7,9 @@ import torch
 
 from lerobot_vpwem.nn.denoiser import condition_mixing_mask, condition_visibility_mask
 from lerobot_vpwem.nn.ema import ExponentialMovingAverage
+from lerobot_vpwem.policies.mail_vpwem.configuration_mail_vpwem import MailVpwemConfig
 from lerobot_vpwem.policies.mail_vpwem.modeling_mail_vpwem import MailVpwemPolicy
+from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig
 from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy, select_by_past_actions
 
 from helpers import ACTION_DIM, STATE_DIM, assert_same_actions, frame, tiny_config, tiny_policy, train_batch
@@ -208,6 +210,8 @@ def test_config_rejects_bad_values():
         tiny_config(memory_fusion="film")
     with pytest.raises(ValueError, match="memory_fusion='none'"):
         tiny_config(memory_fusion="mlp", use_episodic_memory=False)
+    with pytest.raises(ValueError, match="memory_carry"):
+        tiny_config(memory_carry=True, summary_cache_mode="input")
 
 
 def test_error_on_missing_camera():
@@ -313,9 +317,11 @@ def test_optimiser_groups_give_the_compressor_its_own_learning_rate():
     assert len(only["params"]) == len(list(tiny_policy(use_episodic_memory=False).model.parameters()))
 
 
-def test_memory_batch_norm_reads_a_normalised_memory_and_is_off_by_default():
-    assert not any("memory_norm" in key for key in tiny_policy().state_dict())  # the paper's model: no extra weights
-    policy = tiny_policy(memory_norm="batch")
+def test_memory_batch_norm_is_the_default_and_reads_a_normalised_memory():
+    paper = tiny_policy(memory_norm="none")
+    assert not any("memory_norm" in key for key in paper.state_dict())  # the paper's model: no extra weights
+    policy = tiny_policy()
+    assert isinstance(policy.model.memory_norm, torch.nn.BatchNorm1d)
     policy.train()
     loss, _ = policy(train_batch(policy, batch_size=8))
     loss.backward()
@@ -329,6 +335,9 @@ def test_memory_batch_norm_reads_a_normalised_memory_and_is_off_by_default():
     norm = policy.inference_model.memory_norm
     expected = (raw - norm.running_mean) / torch.sqrt(norm.running_var + norm.eps) * norm.weight + norm.bias
     torch.testing.assert_close(policy.episodic_memory, expected)  # what the denoiser reads
+    single = tiny_policy(n_memory_tokens=1).train()
+    with pytest.raises(ValueError, match="batch_size x n_memory_tokens"):
+        single(train_batch(single, batch_size=1))
     with pytest.raises(ValueError, match="memory_norm"):
         tiny_policy(memory_norm="layer")
 
@@ -359,6 +368,23 @@ def test_memory_encoder_grad_trains_the_encoder_through_the_memory_without_chang
     assert not torch.allclose(gradients[0], gradients[1])  # the memory path adds to the encoder's gradient
     with pytest.raises(ValueError, match="frozen_encoder_path"):
         tiny_config(memory_encoder_grad=True, frozen_encoder_path="stage1")
+
+
+@pytest.mark.parametrize(
+    ("config_cls", "overrides", "expected"),
+    [
+        (VpwemConfig, {}, True),  # DP-VPWEM: on by default
+        (VpwemConfig, {"frozen_encoder_path": "stage1"}, False),  # unset + frozen encoder: off, no config error
+        (VpwemConfig, {"use_episodic_memory": False}, False),
+        (VpwemConfig, {"memory_encoder_grad": False}, False),  # the paper
+        (MailVpwemConfig, {}, False),  # MaIL-VPWEM: the sweep showed no gain, so the paper's default
+        (MailVpwemConfig, {"memory_encoder_grad": True}, True),
+    ],
+)
+def test_memory_encoder_grad_unset_resolves_per_policy_type(config_cls, overrides, expected):
+    config = tiny_config(config_cls=config_cls, **overrides)
+    assert config.memory_encoder_grad is overrides.get("memory_encoder_grad")  # saved as given: unset stays None
+    assert config.trains_encoder_through_memory is expected
 
 
 def test_the_recall_loss_is_off_by_default_and_trains_the_compressor_when_on():

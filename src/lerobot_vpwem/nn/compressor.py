@@ -8,6 +8,12 @@ Each *push* of a frame embedding o_tau does, for every batch row selected by ``m
    code's finite receptive field of N*S pushes) to that block's summary cache (FIFO, S entries, detached);
 4. the episodic memory is an output projection of the last block's output.
 
+With ``carry`` the first block's queries are the learned queries plus the previous pass's last-block output
+(layer-normalised; the newest entry of the last block's summary cache): the memory tokens become a recurrent
+state carried through the blocks' residual stream, so what a pass wrote stays unless a later pass overwrites
+it. Without it, a frame that has left the observation cache survives only through self-attention over the
+summary caches, which must re-select it at every pass.
+
 Cached tensors are detached: history reaches the present only through cached embeddings, not through
 back-propagation in time, unless training asks for truncated back-propagation through the last K replayed
 pushes (``forward(..., bptt_pushes=K)``), which is the only way a loss at the go step can teach earlier passes
@@ -117,10 +123,13 @@ class ContextualMemoryCompressor(nn.Module):
         heads: int,
         dropout: float,
         cache_mode: str = "output",
+        carry: bool = False,
     ):
         super().__init__()
         if cache_mode not in ("output", "input"):
             raise ValueError(f"cache_mode must be 'output' or 'input', got {cache_mode!r}.")
+        if carry and cache_mode != "output":
+            raise ValueError("carry reads the previous pass's output from the summary cache: use cache_mode='output'.")
         self.dim, self.n_tokens, self.cache_size, self.cache_mode = dim, n_tokens, cache_size, cache_mode
         self.queries = nn.Parameter(torch.randn(n_tokens, dim) * dim**-0.5)
         self.time_embedding = DiffusionSinusoidalPosEmb(dim)
@@ -129,6 +138,7 @@ class ContextualMemoryCompressor(nn.Module):
         self.blocks = nn.ModuleList([CompressorBlock(dim, heads, dropout) for _ in range(n_layers)])
         self.out_norm = nn.LayerNorm(dim)
         self.out_proj = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, dim))
+        self.carry_norm = nn.LayerNorm(dim) if carry else None
 
     # --- state handling -------------------------------------------------------------------------------
     def empty_state(self, batch_size: int) -> CompressorState:
@@ -220,6 +230,8 @@ class ContextualMemoryCompressor(nn.Module):
         batch = obs_cache.shape[0]
         frames = self.frame_norm(self.frame_proj(obs_cache))  # (B, S, D)
         x = self.queries.unsqueeze(0).expand(batch, -1, -1)  # (B, M, D)
+        if self.carry_norm is not None:  # the last block's output in the latest pass; nothing before the first push
+            x = x + self.carry_norm(summaries[-1, :, -1]) * summary_valid[:, -1, None, None].to(x.dtype)
         cached = []
         for block, block_summaries in zip(self.blocks, summaries, strict=True):
             out = block(x, block_summaries, summary_valid, frames, obs_valid, dropout)

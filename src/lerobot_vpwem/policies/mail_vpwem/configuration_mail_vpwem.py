@@ -3,7 +3,8 @@
 Everything but the denoiser (encoder, compressor, time structure, diffusion, EMA, optimiser) is shared with
 DP-VPWEM (``MemoryPolicyConfig``), ``denoiser_dropout`` (the input-embedding dropout) included; the
 transformer's own fields are not part of this config. With ``use_episodic_memory=false`` this is the plain
-MaIL baseline on the same encoder.
+MaIL baseline on the same encoder. Unset, ``memory_encoder_grad`` stays off here (``encoder_grad_by_default``):
+with memory batch-norm the encoder gradient did not lift MaIL-VPWEM's seeds on CueRecall (docs/memory_sweep.md).
 """
 
 from __future__ import annotations

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
@@ -38,6 +39,10 @@ class MemoryPolicyConfig(PreTrainedConfig):
     - the denoiser predicts ``L - 1`` past actions plus ``chunk_size`` future ones; the first
       ``n_action_steps`` future actions are executed.
     """
+
+    # What `memory_encoder_grad` left unset means for this policy type: on only where the seed sweep showed that
+    # it helps (docs/memory_sweep.md); the paper's behaviour (off) otherwise.
+    encoder_grad_by_default: ClassVar[bool] = False
 
     # --- Time structure -------------------------------------------------------------------------
     n_obs_steps: int = 2  # L: working-memory window
@@ -99,6 +104,10 @@ class MemoryPolicyConfig(PreTrainedConfig):
     # "output": each block caches its output (a true recurrence: a frame can influence the memory forever).
     # "input": each block caches its input queries, as the reference code does (receptive field N*S pushes).
     summary_cache_mode: str = "output"
+    # Carry the memory tokens from pass to pass: each pass's first block starts from the learned queries plus
+    # the previous pass's output (False = the paper: from the learned queries alone, so a frame that has left
+    # the observation cache lives on only through attention over the summary caches). Needs "output" caching.
+    memory_carry: bool = False
     subsample_ratio: int = 5  # one memory frame per segment of this many frames (paper: 5 MIKASA / 20 others)
     # With dense histories, which frame of a segment is pushed in training: "random" (the paper's robustness
     # trick) or "first" (exactly what inference pushes). Inference always pushes the segment's first frame.
@@ -116,17 +125,20 @@ class MemoryPolicyConfig(PreTrainedConfig):
     # What the recall head reconstructs: "frame" (the frame's embedding) or "residual" (what a time-only
     # prior misses, at unit scale: the part of the frame that differs between episodes; see nn/recall.py).
     memory_recall_target: str = "frame"
-    # How the episodic memory is normalised before the denoiser reads it. "none": as the compressor outputs it
-    # (the paper). "batch": BatchNorm of every memory token's features over the batch (running statistics at
-    # inference), so the part of the memory that differs between episodes reaches the denoiser at unit scale
-    # however small it starts next to the memory's shared constant part.
-    memory_norm: str = "none"
-    # Train the observation encoder through the episodic memory too (False = the paper: memory frames are
+    # How the episodic memory is normalised before the denoiser reads it. "batch" (default): BatchNorm of every
+    # memory token's features over the batch (running statistics at inference), so the part of the memory that
+    # differs between episodes reaches the denoiser at unit scale however small it starts next to the memory's
+    # shared constant part (docs/memory_sweep.md: memory use on 9-10 of 10 training seeds against 1 of 6).
+    # "none": as the compressor outputs it (the paper).
+    memory_norm: str = "batch"
+    # Train the observation encoder through the episodic memory too. False = the paper: memory frames are
     # encoded without gradient, so nothing teaches the encoder to keep a feature that matters only later, e.g.
-    # a cue colour that no action during the cue depends on). The last compressor pass then back-propagates into
+    # a cue colour that no action during the cue depends on. True: the last compressor pass back-propagates into
     # every frame in its observation cache, and with `compressor_bptt_pushes` = K into the frames of the K
     # replayed pushes too (a cue that has left the cache); costs an encoder backward pass per such frame.
-    memory_encoder_grad: bool = False
+    # None (auto, the default): `encoder_grad_by_default` of the policy type, off when the encoder is frozen
+    # (`frozen_encoder_path`) or there is no episodic memory.
+    memory_encoder_grad: bool | None = None
 
     # --- Denoiser input ---------------------------------------------------------------------------
     denoiser_dropout: float = 0.1  # dropout of the denoiser's input token embeddings (any denoiser)
@@ -213,6 +225,11 @@ class MemoryPolicyConfig(PreTrainedConfig):
         if self.condition_layers > 0:
             _require_divides("condition_heads", self.condition_heads, self.dim_model)
         _choice("summary_cache_mode", self.summary_cache_mode, SUMMARY_CACHE_MODES)
+        _require(
+            not self.memory_carry or self.summary_cache_mode == "output",
+            "`memory_carry` reads the previous pass's output from the summary caches: set "
+            "`summary_cache_mode='output'` or `memory_carry=false`.",
+        )
         _choice("memory_frame_choice", self.memory_frame_choice, MEMORY_FRAME_CHOICES)
         _choice("history_sampling", self.history_sampling, HISTORY_SAMPLINGS)
         _choice("on_long_episode", self.on_long_episode, LONG_EPISODE_MODES)
@@ -221,8 +238,8 @@ class MemoryPolicyConfig(PreTrainedConfig):
         _choice("memory_fusion", self.memory_fusion, MEMORY_FUSIONS)
         _require(
             not (self.memory_encoder_grad and self.frozen_encoder_path is not None),
-            "`memory_encoder_grad` trains the encoder through the memory, but `frozen_encoder_path` freezes it: "
-            "unset one of them.",
+            "`memory_encoder_grad=true` trains the encoder through the memory, but `frozen_encoder_path` freezes it: "
+            "drop one of them (`memory_encoder_grad` left unset is off with a frozen encoder).",
         )
         _require(
             self.memory_fusion == "none" or self.use_episodic_memory,
@@ -248,6 +265,13 @@ class MemoryPolicyConfig(PreTrainedConfig):
     def n_action_tokens(self) -> int:
         """Past actions a_{t-L+1}..a_{t-1} plus the predicted chunk a_t..a_{t+H-1}."""
         return self.n_obs_steps - 1 + self.chunk_size
+
+    @property
+    def trains_encoder_through_memory(self) -> bool:
+        """``memory_encoder_grad`` resolved: whether the loss reaches the encoder through the memory frames."""
+        if self.memory_encoder_grad is not None:
+            return self.memory_encoder_grad
+        return self.encoder_grad_by_default and self.use_episodic_memory and self.frozen_encoder_path is None
 
     @property
     def uses_embedding_store(self) -> bool:
@@ -347,6 +371,9 @@ class MemoryPolicyConfig(PreTrainedConfig):
 @dataclass
 class VpwemConfig(MemoryPolicyConfig):
     """DP-VPWEM: the shared memory-policy fields plus Chi's causal transformer decoder as the denoiser."""
+
+    # CueRecall delay 38, batch-norm on: memory use on 10 of 10 training seeds with it, 9 of 10 without.
+    encoder_grad_by_default: ClassVar[bool] = True
 
     denoiser_layers: int = 8
     denoiser_heads: int = 4

@@ -65,6 +65,7 @@ class VpwemModel(nn.Module):
                 heads=config.compressor_heads,
                 dropout=config.compressor_dropout,
                 cache_mode=config.summary_cache_mode,
+                carry=config.memory_carry,
             )
             if config.use_episodic_memory
             else None
@@ -84,6 +85,11 @@ class VpwemModel(nn.Module):
         """(B, M, D) episodic memory as the denoiser reads it (``memory_norm``)."""
         if episodic is None or isinstance(self.memory_norm, nn.Identity):
             return episodic
+        if self.memory_norm.training and episodic.shape[0] * episodic.shape[1] < 2:
+            raise ValueError(
+                "memory_norm='batch' normalises the memory over the batch, which needs batch_size x n_memory_tokens "
+                ">= 2 in training: raise --batch_size or --policy.n_memory_tokens, or set --policy.memory_norm=none."
+            )
         return self.memory_norm(episodic.flatten(0, 1)).view_as(episodic)
 
     @staticmethod
@@ -326,7 +332,7 @@ class VpwemPolicy(PreTrainedPolicy):
 
         frames = self._memory_schedule(data.frame_index, config.delta_window_history)
         # The paper encodes memory frames without gradient; memory_encoder_grad lets the loss reach them.
-        grad = contextlib.nullcontext() if config.memory_encoder_grad else torch.no_grad()
+        grad = contextlib.nullcontext() if config.trains_encoder_through_memory else torch.no_grad()
         with grad, record_function("vpwem.encode_memory_frames"):
             memory_frames = self._encode_memory_frames(history, frames.positions, frames.valid)
         return self._compress(working, memory_frames, frames)
