@@ -45,6 +45,7 @@ def test_push_uploads_config_inference_weights_processors_and_a_memory_model_car
     card = (uploaded / "README.md").read_text()
     assert "## Memory (VPWEM)" in card and "| subsample ratio r (one memory frame per r frames) | 5 |" in card
     assert "| training history | 20 frames |" in card and "| training dataset fps | 10 |" in card
+    assert "| memory normalisation (`memory_norm`) | batch |" in card and "| encoder trained through the memory | yes |" in card
 
 
 @pytest.mark.slow

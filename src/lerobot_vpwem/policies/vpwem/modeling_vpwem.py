@@ -577,7 +577,9 @@ def memory_card_section(config: VpwemConfig) -> str:
         ("episodic memory", f"M = {c.n_memory_tokens} tokens, N = {c.compressor_layers} blocks, S = {c.cache_size} cache slots"
          if c.use_episodic_memory else "off (memory-less baseline)"),
         ("subsample ratio r (one memory frame per r frames)", c.subsample_ratio),
-        ("summary cache", c.summary_cache_mode),
+        ("summary cache", c.summary_cache_mode + (", memory carried between passes" if c.memory_carry else "")),
+        ("memory normalisation (`memory_norm`)", c.memory_norm),
+        ("encoder trained through the memory", "yes" if c.trains_encoder_through_memory else "no"),
         ("training history", history),
         ("training dataset fps", c.dataset_fps),
         ("longest training episode (frames)", c.longest_training_episode),
