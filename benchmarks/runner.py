@@ -136,7 +136,7 @@ def run(
     out.mkdir(parents=True, exist_ok=True)
     results_path = out / "results.json"
     results = json.loads(results_path.read_text()) if results_path.exists() else {"runs": [], "datasets": {}}
-    done = {(r["task"], r["variant"], r["seed"], r["steps"]) for r in results["runs"]}
+    done = {(r["task"], r["variant"], r["seed"], r["steps"]): r for r in results["runs"]}
     selected = [replace(tasks[name], env={**tasks[name].env, **budget.env}) for name in args.tasks.split(",")]
     wanted = set(args.variants.split(",")) if args.variants else None
     known = {variant.name for task in selected for variant in variants[task.name]}
@@ -152,13 +152,15 @@ def run(
     ]
     start = time.time()
     for task, variant, seed in tqdm(plan, desc=title, unit="run"):
-        if (task.name, variant.name, seed, budget.steps) in done:
-            continue
         label = f"{variant.name} seed {seed}"
+        flags = [*variant.all_flags(base_flags, task), *budget.flags]
+        recorded = done.get((task.name, variant.name, seed, budget.steps))
+        if recorded is not None:
+            _warn_if_flags_changed(recorded, flags, label, out)
+            continue
         dataset = _dataset(task, budget, out, results)
         results_path.write_text(json.dumps(results, indent=2))
         run_dir = out / task.name / f"{variant.slug}_seed{seed}_steps{budget.steps}"  # --steps runs do not clash
-        flags = [*variant.all_flags(base_flags, task), *budget.flags]
         train_s = 0.0
         if variant.stage1_flags is not None:
             stage1_flags = [*base_flags, *task.policy_flags, *variant.stage1_flags, *budget.flags]
@@ -211,6 +213,20 @@ def run(
     }
     results_path.write_text(json.dumps(results, indent=2))
     return results
+
+
+def _warn_if_flags_changed(recorded: dict, flags: list[str], label: str, out: Path) -> None:
+    """A finished run is reused by name; say so when the benchmark now builds other flags for it (e.g. after
+    a default or preset changed), since its number then describes the recorded flags, not the current ones."""
+    old = recorded.get("flags", [])
+    added = [f for f in flags if f not in old]
+    # A two-stage run's recorded flags end with its stage-1 checkpoint, which the run itself appended.
+    dropped = [f for f in old if f not in flags and not f.startswith("--policy.frozen_encoder_path=")]
+    if added or dropped:
+        print(
+            f"[runner] {out / 'results.json'} holds {label} trained with other flags (now added: {added}, "
+            f"dropped: {dropped}); reporting it as recorded. Pass another --out to train it with the current flags."
+        )
 
 
 def _dataset(task: Task, budget: Budget, out: Path, results: dict) -> Path:

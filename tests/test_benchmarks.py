@@ -26,7 +26,7 @@ import mikasa_memory_probe  # noqa: E402
 import mikasa_outcomes  # noqa: E402
 import runner  # noqa: E402
 
-from presets import CUE_RECALL_CPU_FLAGS  # noqa: E402
+from presets import BN_ENCODER_GRAD, CUE_RECALL_CPU_FLAGS, PAPER_MEMORY_FLAGS  # noqa: E402
 from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy  # noqa: E402
 
 
@@ -65,6 +65,28 @@ def test_vpwem_family_variants_get_the_base_and_task_flags_their_config_has():
     assert theirs.all_flags(base, task) == ["--policy.n_action_steps=4"]
     assert mail.slug == "mail" and theirs.slug == "lerobot_diffusion"
     assert runner.Variant("DP (memory off)").slug == "dp_memory_off"
+
+
+def test_paper_memory_flags_select_the_paper_and_a_row_s_later_flags_override_them():
+    import draccus
+
+    from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig
+
+    def parse(flags):
+        return draccus.parse(VpwemConfig, args=["--" + f.removeprefix("--policy.") for f in flags])
+
+    paper, row = parse(PAPER_MEMORY_FLAGS), parse([*PAPER_MEMORY_FLAGS, *BN_ENCODER_GRAD])
+    assert paper.memory_norm == "none" and not paper.trains_encoder_through_memory
+    assert row.memory_norm == "batch" and row.trains_encoder_through_memory
+
+
+def test_a_resumed_run_with_other_flags_is_reported_not_retrained(tmp_path, capsys):
+    recorded = {"flags": ["--policy.dim_model=64", "--policy.frozen_encoder_path=/stage1"]}
+    runner._warn_if_flags_changed(recorded, ["--policy.dim_model=64"], "DP-VPWEM seed 1", tmp_path)
+    assert capsys.readouterr().out == ""  # the stage-1 path a two-stage run appended is not a change
+    runner._warn_if_flags_changed(recorded, ["--policy.dim_model=64", *PAPER_MEMORY_FLAGS], "DP-VPWEM seed 1", tmp_path)
+    out = capsys.readouterr().out
+    assert "DP-VPWEM seed 1 trained with other flags" in out and "--policy.memory_norm=none" in out
 
 
 def test_cue_recall_baselines_task_puts_the_cue_out_of_every_window():

@@ -12,7 +12,16 @@ from lerobot_vpwem.policies.mail_vpwem.modeling_mail_vpwem import MailVpwemPolic
 from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig
 from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy, select_by_past_actions
 
-from helpers import ACTION_DIM, STATE_DIM, assert_same_actions, frame, tiny_config, tiny_policy, train_batch
+from helpers import (
+    ACTION_DIM,
+    STATE_DIM,
+    assert_same_actions,
+    frame,
+    history_batch,
+    tiny_config,
+    tiny_policy,
+    train_batch,
+)
 
 
 def test_condition_mask_hides_future_frames_only():
@@ -368,6 +377,29 @@ def test_memory_encoder_grad_trains_the_encoder_through_the_memory_without_chang
     assert not torch.allclose(gradients[0], gradients[1])  # the memory path adds to the encoder's gradient
     with pytest.raises(ValueError, match="frozen_encoder_path"):
         tiny_config(memory_encoder_grad=True, frozen_encoder_path="stage1")
+
+
+@pytest.mark.parametrize("bptt", [0, 6])
+def test_memory_encoder_grad_keeps_the_graph_only_of_frames_that_get_a_gradient(bptt, monkeypatch):
+    """Frames older than the last pass's observation cache and the BPTT pushes are encoded without graph: the
+    encoder's gradient is the same as with every memory frame encoded with graph, at fewer frames."""
+    torch.manual_seed(3)
+    episodes = {"observation.state": torch.randn(4, 60, STATE_DIM)}
+    gradients, frames_with_graph = [], []
+    for every_frame in (False, True):
+        policy = tiny_policy(max_history_frames=60, compressor_bptt_pushes=bptt).eval()  # encoder grad: default on
+        if every_frame:
+            monkeypatch.setattr(policy.model.compressor, "first_slot_with_gradient", lambda n_frames, bptt_pushes: 0)
+        sizes = []
+        policy.model.encoder.register_forward_hook(lambda m, i, out: sizes.append((out.shape[0], torch.is_grad_enabled())))
+        batch = history_batch(policy.config, episodes, torch.tensor([59, 50, 40, 30]))
+        torch.manual_seed(1)
+        loss, _ = policy(batch)
+        loss.backward()
+        gradients.append(policy.model.encoder.fuse[0].weight.grad.clone())
+        frames_with_graph.append(sum(n for n, grad in sizes if grad))
+    torch.testing.assert_close(gradients[0], gradients[1], rtol=1e-4, atol=1e-10)  # the gradients are ~1e-6 here
+    assert frames_with_graph[0] < frames_with_graph[1]
 
 
 @pytest.mark.parametrize(

@@ -154,8 +154,8 @@ class ContextualMemoryCompressor(nn.Module):
     def stamp(self, frames: Tensor, timesteps: Tensor) -> Tensor:
         """f_tau = LN(o_tau) + PE(tau), with a float sinusoidal PE (an integer-dtype PE collapses to 2 live dims).
 
-        The parameter-free LayerNorm puts the frame on the PE's scale: the encoder is trained through the
-        working memory only, so its output scale is arbitrary, and a PE that dwarfs it would bury the content.
+        The parameter-free LayerNorm puts the frame on the PE's scale: nothing fixes the encoder's output scale
+        (it may be frozen, or trained through the working memory only), and a PE that dwarfs it would bury the content.
         """
         content = F.layer_norm(frames, frames.shape[-1:])
         return content + self.time_embedding(timesteps.float()).to(frames.dtype)
@@ -211,6 +211,12 @@ class ContextualMemoryCompressor(nn.Module):
             # Rows with no push at all have empty caches here, so this pass yields their empty-memory output too.
             _, memory = self.compress(obs_cache, obs_valid, state.summaries, state.summary_valid, dropout=self.training)
         return memory
+
+    def first_slot_with_gradient(self, n_frames: int, bptt_pushes: int) -> int:
+        """Of ``n_frames`` right-aligned frames given to :meth:`forward`, the first slot whose frame can receive a
+        gradient: the last pass's observation cache holds the last ``cache_size``, and the BPTT passes push the
+        ``bptt_pushes`` before the last one."""
+        return max(0, n_frames - max(self.cache_size, bptt_pushes + 1))
 
     def observation_cache(self, frames: Tensor, timesteps: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
         """The observation cache after pushing ``frames`` (B, K, D) in order, without detaching them (the

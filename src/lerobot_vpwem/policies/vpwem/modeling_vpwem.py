@@ -9,7 +9,6 @@ per batch row and pushes the same frames at the same episode indices, one frame 
 
 from __future__ import annotations
 
-import contextlib
 import logging
 from collections import deque
 from dataclasses import dataclass
@@ -331,10 +330,16 @@ class VpwemPolicy(PreTrainedPolicy):
             return EncodedHistory(working, None, {}, None)
 
         frames = self._memory_schedule(data.frame_index, config.delta_window_history)
-        # The paper encodes memory frames without gradient; memory_encoder_grad lets the loss reach them.
-        grad = contextlib.nullcontext() if config.trains_encoder_through_memory else torch.no_grad()
-        with grad, record_function("vpwem.encode_memory_frames"):
-            memory_frames = self._encode_memory_frames(history, frames.positions, frames.valid)
+        # The paper encodes memory frames without gradient; memory_encoder_grad lets the loss reach the slots that
+        # the compressor back-propagates into (the older ones would get a zero gradient at full encoder cost).
+        n_slots = frames.valid.shape[1]
+        grad_from = (
+            self.model.compressor.first_slot_with_gradient(n_slots, config.compressor_bptt_pushes)
+            if config.trains_encoder_through_memory
+            else n_slots
+        )
+        with record_function("vpwem.encode_memory_frames"):
+            memory_frames = self._encode_memory_frames(history, frames.positions, frames.valid, grad_from)
         return self._compress(working, memory_frames, frames)
 
     def _memory_schedule(self, current: Tensor, history_frames: int) -> MemoryFrames:
@@ -416,13 +421,20 @@ class VpwemPolicy(PreTrainedPolicy):
                 "was built with. Train stage 2 on the dataset stage 1 used, with its preprocessing flags."
             )
 
-    def _encode_memory_frames(self, history: dict[str, Tensor], positions: Tensor, valid: Tensor) -> Tensor:
-        """Encode only the frames that are pushed. Returns (B, K, D), zeros in invalid slots."""
-        rows, slots = valid.nonzero(as_tuple=True)
-        picked = {key: value[rows, positions[rows, slots]] for key, value in history.items()}  # (n, ...)
+    def _encode_memory_frames(
+        self, history: dict[str, Tensor], positions: Tensor, valid: Tensor, grad_from: int
+    ) -> Tensor:
+        """Encode only the frames that are pushed; slots >= ``grad_from`` keep the encoder's graph, older ones are
+        encoded without it. positions / valid (B, K). Returns (B, K, D), zeros in invalid slots."""
         out = torch.zeros(*valid.shape, self.config.dim_model, device=valid.device)
-        if rows.numel() > 0:
-            out[rows, slots] = self.model.encoder(picked).to(out.dtype)
+        for start, stop, grad in ((0, grad_from, False), (grad_from, valid.shape[1], True)):
+            rows, slots = valid[:, start:stop].nonzero(as_tuple=True)
+            if rows.numel() == 0:
+                continue
+            slots = slots + start
+            picked = {key: value[rows, positions[rows, slots]] for key, value in history.items()}  # (n, ...)
+            with torch.set_grad_enabled(grad and torch.is_grad_enabled()):
+                out[rows, slots] = self.model.encoder(picked).to(out.dtype)
         return out
 
     def _drop_memory(self, episodic: Tensor | None) -> Tensor | None:
@@ -578,7 +590,7 @@ def memory_card_section(config: VpwemConfig) -> str:
          if c.use_episodic_memory else "off (memory-less baseline)"),
         ("subsample ratio r (one memory frame per r frames)", c.subsample_ratio),
         ("summary cache", c.summary_cache_mode + (", memory carried between passes" if c.memory_carry else "")),
-        ("memory normalisation (`memory_norm`)", c.memory_norm),
+        ("memory normalisation (`memory_norm`)", c.memory_norm if c.use_episodic_memory else "-"),
         ("encoder trained through the memory", "yes" if c.trains_encoder_through_memory else "no"),
         ("training history", history),
         ("training dataset fps", c.dataset_fps),
