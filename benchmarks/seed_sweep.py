@@ -88,6 +88,15 @@ HYPOTHESES = [
         "DP-VPWEM memory batch-norm + encoder grad + carry + BPTT 20",
         (*BN_ENCODER_GRAD, "--policy.memory_carry=true", "--policy.compressor_bptt_pushes=20"),
     ),
+    # A memory that decays instead of being rewritten: each pass blends into the previous memory through a
+    # keep gate initialised to time constants of 2..T passes (`memory_gate`), so the cue's write is still in the
+    # memory at the go step before anything has learned to keep it; alone and with the gradient through the
+    # recurrence, which lets the gate learn what to keep.
+    Variant("DP-VPWEM memory batch-norm + encoder grad + gate", (*BN_ENCODER_GRAD, "--policy.memory_gate=true")),
+    Variant(
+        "DP-VPWEM memory batch-norm + encoder grad + gate + BPTT 20",
+        (*BN_ENCODER_GRAD, "--policy.memory_gate=true", "--policy.compressor_bptt_pushes=20"),
+    ),
     # A training signal for keeping every pushed frame: reconstruct a random pushed frame from the memory
     # (nn/recall.py), alone and with the gradient through the recurrence.
     Variant("DP-VPWEM memory batch-norm + recall", (*MEMORY_BATCH_NORM, "--policy.memory_recall_weight=1")),

@@ -19,6 +19,7 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 import baselines  # noqa: E402
 import baselines_cue_recall  # noqa: E402
 import checkpoints  # noqa: E402
+import compressor_copy  # noqa: E402
 import long_square  # noqa: E402
 import memory_probe  # noqa: E402
 import mikasa_memory  # noqa: E402
@@ -190,6 +191,20 @@ def _save_cue_recall_policy(path: Path, **overrides) -> None:
     torch.manual_seed(0)
     for part in (VpwemPolicy(config), *make_pre_post_processors(config, dataset_stats=stats)):
         part.save_pretrained(path)
+
+
+def test_compressor_copy_puts_the_cue_in_the_first_frames_and_the_loss_past_the_go_push():
+    variant = compressor_copy.Variant(pushes=6, go=4)
+    task = compressor_copy.CopyTask(variant, torch.Generator().manual_seed(0))
+    frames, timesteps, valid, cue, in_loss = task.batch(64, torch.Generator().manual_seed(1))
+    lengths = valid.sum(1)
+    assert torch.equal(in_loss, lengths >= 4) and not bool((valid[:, :-1] & ~valid[:, 1:]).any())  # right-aligned
+    first = frames[torch.arange(64), 6 - lengths]  # each row's frame 0
+    distance = (first[:, None] - (task.trajectory[0] + task.cues)[None]).norm(dim=-1)  # (64, cues)
+    assert torch.equal(distance.argmin(1), cue)  # frame 0 carries the row's cue (jitter is far smaller)
+    assert timesteps[valid].max() == 5 * compressor_copy.FRAME_STRIDE
+    result = compressor_copy.run(compressor_copy.VARIANTS["22 pushes + gate + BPTT 20"], seed=0, steps=2)
+    assert set(result["after"]) == {"cue_accuracy", "cue_shift"} and result["steps"] == 2
 
 
 def test_memory_probe_runs_on_a_saved_checkpoint(tmp_path):

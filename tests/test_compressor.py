@@ -8,10 +8,10 @@ from lerobot_vpwem.nn.compressor import ContextualMemoryCompressor, fifo_append
 DIM, TOKENS, CACHE, LAYERS = 16, 2, 4, 2
 
 
-def make_compressor(mode="output", seed=0, carry=False):
+def make_compressor(mode="output", seed=0, carry=False, gate_timescale=None):
     torch.manual_seed(seed)
     return ContextualMemoryCompressor(
-        DIM, LAYERS, TOKENS, CACHE, heads=2, dropout=0.0, cache_mode=mode, carry=carry
+        DIM, LAYERS, TOKENS, CACHE, heads=2, dropout=0.0, cache_mode=mode, carry=carry, gate_timescale=gate_timescale
     ).eval()
 
 
@@ -148,8 +148,9 @@ def test_carry_feeds_the_previous_output_to_the_next_pass():
         make_compressor("input", carry=True)
 
 
-def test_carry_forward_matches_step_by_step_pushes():
-    compressor = make_compressor(carry=True)
+@pytest.mark.parametrize("options", [{"carry": True}, {"gate_timescale": 20}])
+def test_recurrent_options_forward_matches_step_by_step_pushes(options):
+    compressor = make_compressor(**options)
     frames, valid = torch.randn(2, 7, DIM), torch.tensor([[True] * 7, [False] * 3 + [True] * 4])
     timesteps = torch.arange(7).expand(2, -1)
     memory = compressor(frames, timesteps, valid, bptt_pushes=2)
@@ -180,6 +181,31 @@ def test_dropout_is_in_the_training_pass_only_whatever_the_module_mode():
     assert not torch.allclose(compressor(frames, timesteps, valid), compressor(frames, timesteps, valid))
     compressor.eval()  # without dropout the training forward is exactly the unrolled inference
     torch.testing.assert_close(compressor(frames, timesteps, valid), unroll(compressor, frames)[1][-1])
+
+
+def test_write_gate_blends_each_pass_into_the_previous_memory_with_chrono_time_constants():
+    """memory = k * previous + (1 - k) * pass output; at initialisation k = sigmoid(b) per feature with time
+    constants 1 / (1 - k) in [2, T], so a frame's write outlives the caches: T passes later the gated memory
+    still differs where the ungated one has forgotten."""
+    timescale = 40
+    gated = make_compressor(gate_timescale=timescale)
+    keep = torch.sigmoid(gated.write_gate.bias)
+    assert ((1 / (1 - keep) >= 2 - 1e-4) & (1 / (1 - keep) <= timescale + 1e-4)).all()
+    state = gated.empty_state(2)
+    frames = torch.randn(2, DIM)
+    pushed = gated.push(state, frames, torch.zeros(2, dtype=torch.long), torch.tensor([True, False]))
+    _, output = gated.compress(pushed.obs_cache, pushed.obs_valid, state.summaries, state.summary_valid)
+    torch.testing.assert_close(pushed.memory[0], keep * state.memory[0] + (1 - keep) * output[0])
+    torch.testing.assert_close(pushed.memory[1], state.memory[1])  # a row that did not push keeps its memory
+
+    differences = {}
+    # Input caching forgets a frame exactly N*S pushes after it (test above): whatever is left is the gate's.
+    for name, compressor in (("gated", make_compressor("input", gate_timescale=timescale)), ("plain", make_compressor("input"))):
+        frames = torch.randn(2, 3 * LAYERS * CACHE, DIM)
+        frames[1, 1:] = frames[0, 1:]  # the rows differ only in the first pushed frame
+        _, memories = unroll(compressor, frames)
+        differences[name] = (memories[-1][0] - memories[-1][1]).abs().max().item()
+    assert differences["plain"] < 1e-5 < 1e-3 < differences["gated"], differences
 
 
 def test_bptt_pushes_change_the_gradient_not_the_memory():

@@ -50,12 +50,14 @@ def test_too_few_slots_keep_the_newest_segments():
     assert timesteps == [15, 20, 25]
 
 
-@pytest.mark.parametrize("n_obs,carry", [(1, False), (2, False), (3, False), (2, True)])
-def test_inference_memory_equals_training_memory(n_obs, carry):
+@pytest.mark.parametrize(
+    "n_obs,options", [(1, {}), (2, {}), (3, {}), (2, {"memory_carry": True}), (2, {"memory_gate": True})]
+)
+def test_inference_memory_equals_training_memory(n_obs, options):
     """Unrolling select_action's caches frame by frame gives the episodic memory that training computes
     from the same episode's history (memory_frame_choice='first', eval mode so no dropout)."""
     policy = tiny_policy(
-        history_sampling="dense", memory_frame_choice="first", use_ema=False, n_obs_steps=n_obs, memory_carry=carry
+        history_sampling="dense", memory_frame_choice="first", use_ema=False, n_obs_steps=n_obs, **options
     ).eval()
     length = 20
     episode = {"observation.state": torch.randn(1, length, STATE_DIM)}

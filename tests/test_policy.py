@@ -10,7 +10,7 @@ from lerobot_vpwem.nn.ema import ExponentialMovingAverage
 from lerobot_vpwem.policies.mail_vpwem.configuration_mail_vpwem import MailVpwemConfig
 from lerobot_vpwem.policies.mail_vpwem.modeling_mail_vpwem import MailVpwemPolicy
 from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig
-from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy, select_by_past_actions
+from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy, memory_card_section, select_by_past_actions
 
 from helpers import (
     ACTION_DIM,
@@ -324,6 +324,18 @@ def test_optimiser_groups_give_the_compressor_its_own_learning_rate():
     assert [group["lr"] for group in optimizer.param_groups] == pytest.approx([1e-3, 1e-2])
     (only,) = tiny_policy(use_episodic_memory=False).get_optim_params()  # no compressor, one group
     assert len(only["params"]) == len(list(tiny_policy(use_episodic_memory=False).model.parameters()))
+
+
+def test_memory_gate_adds_a_trained_write_gate_initialised_to_the_training_push_count():
+    assert tiny_policy().model.compressor.write_gate is None  # the paper's memory: the last pass's output
+    policy = tiny_policy(memory_gate=True, compressor_bptt_pushes=2).train()
+    gate = policy.model.compressor.write_gate
+    time_constants = 1 + gate.bias.detach().exp()  # 1 / (1 - sigmoid(b))
+    assert time_constants.min() >= 2 - 1e-4 and time_constants.max() <= policy.config.max_memory_frames + 1e-4
+    loss, _ = policy(train_batch(policy, batch_size=8))
+    loss.backward()
+    assert gate.weight.grad is not None and gate.weight.grad.abs().sum() > 0
+    assert "| memory write gate (`memory_gate`) | on |" in memory_card_section(policy.config)
 
 
 def test_memory_batch_norm_is_the_default_and_reads_a_normalised_memory():

@@ -14,6 +14,12 @@ state carried through the blocks' residual stream, so what a pass wrote stays un
 it. Without it, a frame that has left the observation cache survives only through self-attention over the
 summary caches, which must re-select it at every pass.
 
+With a write gate (``gate_timescale``) the episodic memory is a gated running state rather than the last pass's
+output: memory_tau = k * memory_{tau-1} + (1 - k) * out_tau, with a per-feature keep gate k computed from both
+and initialised to keep features over 2..T passes (:func:`chrono_gate`). What a pass wrote then decays slowly
+instead of having to be re-selected, and the denoiser can discover an old frame's content in the memory
+before the compressor has learned to keep it.
+
 Cached tensors are detached: history reaches the present only through cached embeddings, not through
 back-propagation in time, unless training asks for truncated back-propagation through the last K replayed
 pushes (``forward(..., bptt_pushes=K)``), which is the only way a loss at the go step can teach earlier passes
@@ -124,6 +130,7 @@ class ContextualMemoryCompressor(nn.Module):
         dropout: float,
         cache_mode: str = "output",
         carry: bool = False,
+        gate_timescale: int | None = None,
     ):
         super().__init__()
         if cache_mode not in ("output", "input"):
@@ -139,6 +146,7 @@ class ContextualMemoryCompressor(nn.Module):
         self.out_norm = nn.LayerNorm(dim)
         self.out_proj = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, dim))
         self.carry_norm = nn.LayerNorm(dim) if carry else None
+        self.write_gate = None if gate_timescale is None else chrono_gate(dim, gate_timescale)
 
     # --- state handling -------------------------------------------------------------------------------
     def empty_state(self, batch_size: int) -> CompressorState:
@@ -148,7 +156,7 @@ class ContextualMemoryCompressor(nn.Module):
         obs_valid = torch.zeros(batch_size, self.cache_size, dtype=torch.bool, device=ref.device)
         summaries = ref.new_zeros(len(self.blocks), batch_size, self.cache_size, self.n_tokens, self.dim)
         summary_valid = obs_valid.clone()
-        _, memory = self.compress(obs_cache, obs_valid, summaries, summary_valid)
+        _, memory = self.compress(obs_cache, obs_valid, summaries, summary_valid, previous=None)
         return CompressorState(obs_cache, obs_valid, summaries, summary_valid, memory)
 
     def stamp(self, frames: Tensor, timesteps: Tensor) -> Tensor:
@@ -171,7 +179,7 @@ class ContextualMemoryCompressor(nn.Module):
         obs_cache, obs_valid = fifo_append(
             state.obs_cache, state.obs_valid, stamped if keep_graph else stamped.detach(), mask
         )
-        cached, memory = self.compress(obs_cache, obs_valid, state.summaries, state.summary_valid)
+        cached, memory = self.compress(obs_cache, obs_valid, state.summaries, state.summary_valid, state.memory)
         cached = cached if keep_graph else cached.detach()
         summaries, summary_valid = fifo_append(state.summaries, state.summary_valid, cached, mask, slot_dim=2)
         memory = torch.where(mask[:, None, None], memory, state.memory)
@@ -209,7 +217,9 @@ class ContextualMemoryCompressor(nn.Module):
                 stamped = self.stamp(frames[:, -1], timesteps[:, -1]).detach()
                 obs_cache, obs_valid = fifo_append(state.obs_cache, state.obs_valid, stamped, valid[:, -1])
             # Rows with no push at all have empty caches here, so this pass yields their empty-memory output too.
-            _, memory = self.compress(obs_cache, obs_valid, state.summaries, state.summary_valid, dropout=self.training)
+            _, memory = self.compress(
+                obs_cache, obs_valid, state.summaries, state.summary_valid, state.memory, dropout=self.training
+            )
         return memory
 
     def first_slot_with_gradient(self, n_frames: int, bptt_pushes: int) -> int:
@@ -229,10 +239,17 @@ class ContextualMemoryCompressor(nn.Module):
 
     # --- one pass through the blocks ---------------------------------------------------------------------
     def compress(
-        self, obs_cache: Tensor, obs_valid: Tensor, summaries: Tensor, summary_valid: Tensor, dropout: bool = False
+        self,
+        obs_cache: Tensor,
+        obs_valid: Tensor,
+        summaries: Tensor,
+        summary_valid: Tensor,
+        previous: Tensor | None = None,
+        dropout: bool = False,
     ) -> tuple[Tensor, Tensor]:
-        """One pass through the blocks (``dropout`` only in a training pass). Returns (entries to cache per
-        block (N, B, M, D), memory (B, M, D))."""
+        """One pass through the blocks (``dropout`` only in a training pass); ``previous`` (B, M, D) is the memory
+        before this pass (None for the empty state), which the write gate blends in. Returns (entries to cache
+        per block (N, B, M, D), memory (B, M, D))."""
         batch = obs_cache.shape[0]
         frames = self.frame_norm(self.frame_proj(obs_cache))  # (B, S, D)
         x = self.queries.unsqueeze(0).expand(batch, -1, -1)  # (B, M, D)
@@ -243,5 +260,24 @@ class ContextualMemoryCompressor(nn.Module):
             out = block(x, block_summaries, summary_valid, frames, obs_valid, dropout)
             cached.append(out if self.cache_mode == "output" else x)
             x = out
-        return torch.stack(cached), self.out_proj(self.out_norm(x))
+        memory = self.out_proj(self.out_norm(x))
+        if self.write_gate is not None and previous is not None:
+            keep = torch.sigmoid(self.write_gate(torch.cat([previous, memory], dim=-1)))  # (B, M, D) in (0, 1)
+            memory = keep * previous + (1 - keep) * memory
+        return torch.stack(cached), memory
+
+
+def chrono_gate(dim: int, timescale: int) -> nn.Linear:
+    """The write gate's projection [previous memory, new memory] (2D) -> per-feature keep logits (D).
+
+    Chrono initialisation (Tallec & Ollivier, 2018): zero weights and biases log(U(1, T - 1)), so at
+    initialisation feature j keeps a fraction sigmoid(b_j) of the memory at every pass, i.e. forgets with a
+    time constant of 1 + e^b_j passes, spread over [2, T]: what an early pass wrote is still a sizeable part of
+    the memory T passes later, before any gradient has taught the gate to keep it.
+    """
+    gate = nn.Linear(2 * dim, dim)
+    nn.init.zeros_(gate.weight)
+    with torch.no_grad():
+        gate.bias.copy_(torch.empty(dim).uniform_(1, max(timescale - 1, 1) + 1e-6).log())
+    return gate
 

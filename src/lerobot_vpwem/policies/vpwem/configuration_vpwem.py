@@ -108,6 +108,11 @@ class MemoryPolicyConfig(PreTrainedConfig):
     # the previous pass's output (False = the paper: from the learned queries alone, so a frame that has left
     # the observation cache lives on only through attention over the summary caches). Needs "output" caching.
     memory_carry: bool = False
+    # Make the episodic memory a gated running state: each pass blends its output into the previous memory
+    # through a learned per-feature keep gate, initialised to keep features for 2 .. max_memory_frames passes
+    # (chrono initialisation), so a frame's content stays in the memory long after it left the caches
+    # (False = the paper: the memory is the last pass's output).
+    memory_gate: bool = False
     subsample_ratio: int = 5  # one memory frame per segment of this many frames (paper: 5 MIKASA / 20 others)
     # With dense histories, which frame of a segment is pushed in training: "random" (the paper's robustness
     # trick) or "first" (exactly what inference pushes). Inference always pushes the segment's first frame.
