@@ -48,7 +48,7 @@ class Variant:
 
 
 VARIANTS = {
-    "cue in the observation cache (10 pushes)": Variant(pushes=10, go=8),
+    "10 pushes (the cue 2 pushes past the observation cache)": Variant(pushes=10, go=8),
     "22 pushes": Variant(),
     "22 pushes + BPTT 20": Variant(bptt_pushes=20),
     "22 pushes + gate": Variant(gate=True),

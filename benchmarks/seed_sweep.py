@@ -5,8 +5,10 @@ the policy's defaults are the "memory batch-norm + encoder grad" row, which made
 runner (``lerobot-vpwem-train`` by default: same losses as ``lerobot-train``, several times faster here),
 evaluates each with ``lerobot-eval`` on env seeds 10000+, and probes each final checkpoint with
 ``memory_probe.probe`` before it is deleted: the target accuracy from the episodic memory and the cue shift
-(how far the cue moves the memory, relative to its norm) at the step before the go step. A run that failed
-to use its memory shows chance success and a cue shift near 0 (see ``docs/memory_sweep.md``).
+(how far the cue moves the memory, relative to its norm) at the step before the go step, the cue shift every
+``PROBE_EVERY`` steps of the delay, and the success when the expert holds the pointer still until the go step
+(two probe rollouts per run). A run that failed to use its memory shows chance success and a cue shift near 0
+(see ``docs/memory_sweep.md``).
 
     python benchmarks/seed_sweep.py                                  # every hypothesis, both delays, seeds 1-10
     python benchmarks/seed_sweep.py --variants "DP-VPWEM" --seeds 1,2,3
@@ -111,17 +113,29 @@ HYPOTHESES = [
     ),
 ]
 PROBE_EPISODES_PER_TARGET = 10
+PROBE_EVERY = 10  # frames between the cue-shift samples over the delay
 
 
 def probe_memory(checkpoint: Path, task: Task) -> dict:
-    """Target accuracy and cue shift of the episodic memory at the step before the go step."""
+    """The episodic memory over the delay, and the policy's success when the expert holds the pointer still.
+
+    ``cue_shift_by_step`` tells a cue that was never written (~0 throughout) from one written and then washed out
+    (large early, ~0 before the go step); ``hold_still_success`` (the expert acts until the go step, the policy
+    after it) separates reading the memory from the policy's own drift over the delay.
+    """
     if not PreTrainedConfig.from_pretrained(checkpoint).use_episodic_memory:
         return {}  # a memory-off row: nothing to probe
     policy, preprocessor, postprocessor = load_memory_policy(checkpoint)
     go_step = task.env["go_step"]
-    result = probe(policy, preprocessor, postprocessor, task.env, PROBE_EPISODES_PER_TARGET, go_step, False, EVAL_SEED)
-    last = next(r for r in result["rows"] if r["step"] == go_step - 1)
-    return {"probe_accuracy": round(last["accuracy"], 3), "cue_shift": round(last["cue_shift"], 4)}
+    own = probe(policy, preprocessor, postprocessor, task.env, PROBE_EPISODES_PER_TARGET, PROBE_EVERY, False, EVAL_SEED)
+    held = probe(policy, preprocessor, postprocessor, task.env, PROBE_EPISODES_PER_TARGET, go_step, True, EVAL_SEED)
+    last = next(r for r in own["rows"] if r["step"] == go_step - 1)
+    return {
+        "probe_accuracy": round(last["accuracy"], 3),
+        "cue_shift": round(last["cue_shift"], 4),
+        "cue_shift_by_step": {str(r["step"]): round(r["cue_shift"], 4) for r in own["rows"] if r["step"] < go_step},
+        "hold_still_success": round(sum(held["success_per_target"]) / len(held["success_per_target"]), 3),
+    }
 
 
 BENCHMARK = runner.Benchmark(
@@ -171,12 +185,19 @@ def hypothesis_table(runs: list[dict]) -> str:
 
 
 def per_run_table(runs: list[dict]) -> str:
-    """Every run's success, probe accuracy and cue shift (probe at the step before the go step)."""
-    lines = ["| task | hypothesis | steps | seed | success | probe accuracy | cue shift |", "|---|---|---|---|---|---|---|"]
+    """Every run's success, probe accuracy and cue shift before the go step, and (runs probed since they were
+    recorded) its success with the pointer held still over the delay and its cue shift over the delay."""
+    lines = [
+        "| task | hypothesis | steps | seed | success | probe accuracy | cue shift | hold-still success | "
+        f"cue shift every {PROBE_EVERY} steps |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in sorted(runs, key=lambda r: (r["task"], r["variant"], r["steps"], r["seed"])):
+        over_delay = ", ".join(f"{v:.3f}" for v in r["cue_shift_by_step"].values()) if "cue_shift_by_step" in r else "-"
         lines.append(
             f"| {r['task']} | {r['variant']} | {r['steps']} | {r['seed']} | {r['success']:.2f} | "
-            f"{r.get('probe_accuracy', '-')} | {r.get('cue_shift', '-')} |"
+            f"{r.get('probe_accuracy', '-')} | {r.get('cue_shift', '-')} | {r.get('hold_still_success', '-')} | "
+            f"{over_delay} |"
         )
     return "\n".join(lines) + "\n"
 

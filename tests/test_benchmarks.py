@@ -26,6 +26,7 @@ import mikasa_memory  # noqa: E402
 import mikasa_memory_probe  # noqa: E402
 import mikasa_outcomes  # noqa: E402
 import runner  # noqa: E402
+import seed_sweep  # noqa: E402
 
 from presets import BN_ENCODER_GRAD, CUE_RECALL_CPU_FLAGS, PAPER_MEMORY_FLAGS  # noqa: E402
 from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy  # noqa: E402
@@ -329,11 +330,15 @@ def test_seed_sweep_trains_a_two_stage_run_in_memory_and_probes_it(tmp_path):
     stage1 = tmp_path / "cue_recall_delay38" / "dp_vpwem_two_stage_seed1_steps4" / "stage1"
     assert any(flag == f"--policy.frozen_encoder_path={stage1}/checkpoints/last/pretrained_model" for flag in run["flags"])
     assert 0.0 <= run["probe_accuracy"] <= 1.0 and run["cue_shift"] >= 0.0
+    assert 0.0 <= run["hold_still_success"] <= 1.0
+    go_step = seed_sweep.TASKS["cue_recall_delay38"].env["go_step"]
+    assert list(run["cue_shift_by_step"]) == [*map(str, range(0, go_step, seed_sweep.PROBE_EVERY)), str(go_step - 1)]
+    assert run["cue_shift_by_step"][str(go_step - 1)] == run["cue_shift"]
     assert not (stage1 / "checkpoints").exists()  # weights of both stages deleted after the probe
     hypotheses = (tmp_path / "hypotheses.md").read_text()  # every run: per hypothesis, then per run
     assert "| cue_recall_delay38 | DP-VPWEM two-stage | 4 | 1 | " in hypotheses
     memory_off_row = next(line for line in hypotheses.splitlines() if line.startswith("| cue_recall_delay38 | DP (memory off) | 4 | 1 | "))
-    assert memory_off_row.endswith("| - |")  # no cue shift without episodic memory
+    assert memory_off_row.endswith("| - | - | - | - |")  # nothing probed without episodic memory
 
 
 # --- mikasa_outcomes.py: how MIKASA episodes end ----------------------------------------------------------

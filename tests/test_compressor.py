@@ -151,6 +151,8 @@ def test_carry_feeds_the_previous_output_to_the_next_pass():
 @pytest.mark.parametrize("options", [{"carry": True}, {"gate_timescale": 20}])
 def test_recurrent_options_forward_matches_step_by_step_pushes(options):
     compressor = make_compressor(**options)
+    if compressor.write_gate is not None:  # a trained gate: the keep gate depends on both of its inputs
+        torch.nn.init.normal_(compressor.write_gate.weight, std=0.3)
     frames, valid = torch.randn(2, 7, DIM), torch.tensor([[True] * 7, [False] * 3 + [True] * 4])
     timesteps = torch.arange(7).expand(2, -1)
     memory = compressor(frames, timesteps, valid, bptt_pushes=2)

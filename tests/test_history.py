@@ -59,6 +59,8 @@ def test_inference_memory_equals_training_memory(n_obs, options):
     policy = tiny_policy(
         history_sampling="dense", memory_frame_choice="first", use_ema=False, n_obs_steps=n_obs, **options
     ).eval()
+    if policy.model.compressor.write_gate is not None:  # a trained gate: the keep gate depends on both of its inputs
+        torch.nn.init.normal_(policy.model.compressor.write_gate.weight, std=0.3)
     length = 20
     episode = {"observation.state": torch.randn(1, length, STATE_DIM)}
     memories = []

@@ -221,6 +221,9 @@ def test_config_rejects_bad_values():
         tiny_config(memory_fusion="mlp", use_episodic_memory=False)
     with pytest.raises(ValueError, match="memory_carry"):
         tiny_config(memory_carry=True, summary_cache_mode="input")
+    for memory_only in ({"memory_gate": True}, {"memory_carry": True}, {"compressor_bptt_pushes": 4}, {"memory_recall_weight": 1.0}):
+        with pytest.raises(ValueError, match=f"`{next(iter(memory_only))}` only act on the episodic memory"):
+            tiny_config(use_episodic_memory=False, **memory_only)
 
 
 def test_error_on_missing_camera():

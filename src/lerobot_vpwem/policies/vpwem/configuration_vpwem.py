@@ -251,6 +251,18 @@ class MemoryPolicyConfig(PreTrainedConfig):
             f"`memory_fusion={self.memory_fusion!r}` mixes the episodic memory into the working memory; "
             "set `memory_fusion='none'` when `use_episodic_memory=false`.",
         )
+        memory_only = {
+            "memory_gate": self.memory_gate,
+            "memory_carry": self.memory_carry,
+            "compressor_bptt_pushes": self.compressor_bptt_pushes > 0,
+            "memory_recall_weight": self.memory_recall_weight > 0,
+        }
+        enabled = [name for name, on in memory_only.items() if on]
+        _require(
+            self.use_episodic_memory or not enabled,
+            f"{', '.join(f'`{name}`' for name in enabled)} only act on the episodic memory, which "
+            "`use_episodic_memory=false` turns off: drop them or set `use_episodic_memory=true`.",
+        )
         _choice("noise_scheduler_type", self.noise_scheduler_type, NOISE_SCHEDULERS)
         _choice("prediction_type", self.prediction_type, ("epsilon", "sample"))
         _require(0.0 <= self.memory_dropout < 1.0, f"`memory_dropout` must be in [0, 1), got {self.memory_dropout}.")
