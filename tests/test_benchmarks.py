@@ -337,8 +337,9 @@ def test_seed_sweep_trains_a_two_stage_run_in_memory_and_probes_it(tmp_path):
     assert not (stage1 / "checkpoints").exists()  # weights of both stages deleted after the probe
     hypotheses = (tmp_path / "hypotheses.md").read_text()  # every run: per hypothesis, then per run
     assert "| cue_recall_delay38 | DP-VPWEM two-stage | 4 | 1 | " in hypotheses
-    memory_off_row = next(line for line in hypotheses.splitlines() if line.startswith("| cue_recall_delay38 | DP (memory off) | 4 | 1 | "))
-    assert memory_off_row.endswith("| - | - | - | - |")  # nothing probed without episodic memory
+    summary_row, run_row = (line for line in hypotheses.splitlines() if line.startswith("| cue_recall_delay38 | DP (memory off) | 4 | 1 | "))
+    assert summary_row.endswith("| - |")  # no cue shift without episodic memory
+    assert run_row.endswith("| - | - | - | - |")  # nothing probed: accuracy, shift, hold-still, shift over the delay
 
 
 # --- mikasa_outcomes.py: how MIKASA episodes end ----------------------------------------------------------
