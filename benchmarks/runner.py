@@ -54,6 +54,10 @@ class Variant:
     # checkpoint is passed to this variant as `--policy.frozen_encoder_path`.
     stage1_flags: tuple[str, ...] | None = None
 
+    def __post_init__(self):
+        if "," in self.name:  # --variants is a comma-separated list of names
+            raise ValueError(f"variant name {self.name!r} has a comma, so --variants could not select it")
+
     @property
     def slug(self) -> str:
         return re.sub(r"[^a-z0-9]+", "_", self.name.lower()).strip("_")

@@ -171,6 +171,11 @@ def test_an_unknown_variant_name_is_refused_before_any_work(tmp_path):
     assert not (tmp_path / "data").exists()
 
 
+def test_a_variant_name_that_variants_could_not_select_is_refused():
+    with pytest.raises(ValueError, match="has a comma"):
+        runner.Variant("DP-VPWEM recall, no dropout")
+
+
 def test_memory_probe_separation_is_leave_one_out_nearest_centroid_and_relative_shift():
     labels = torch.tensor([0, 0, 1, 1, 2, 2])
     centres = torch.tensor([[0.0, 10.0], [10.0, 0.0], [0.0, -10.0]])

@@ -148,7 +148,7 @@ def test_carry_feeds_the_previous_output_to_the_next_pass():
         make_compressor("input", carry=True)
 
 
-@pytest.mark.parametrize("options", [{"carry": True}, {"gate_timescale": 20}])
+@pytest.mark.parametrize("options", [{"carry": True}, {"gate_timescale": 20}, {"carry": True, "gate_timescale": 20}])
 def test_recurrent_options_forward_matches_step_by_step_pushes(options):
     compressor = make_compressor(**options)
     if compressor.write_gate is not None:  # a trained gate: the keep gate depends on both of its inputs

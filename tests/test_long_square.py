@@ -30,7 +30,7 @@ from lerobot_vpwem.envs.long_square import (
     LongHorizonSquare,
     target_peg_for,
 )
-from lerobot_vpwem.envs.long_square_expert import long_square_expert
+from lerobot_vpwem.envs.long_square_expert import SCRIPT, long_square_expert
 
 HOLD = np.zeros(7, dtype=np.float32)
 
@@ -76,6 +76,27 @@ def test_reset_shapes_and_config_features_agree(env):
     assert obs["agent_pos"].dtype == np.float32 and info == {"is_success": False}
     assert env.action_space.shape == cfg.features["action"].shape == (7,)
     assert cfg.gym_id == "gym_long_square/LongHorizonSquare-v0" and cfg.fps == 20
+
+
+def test_the_nut_is_also_observed_relative_to_the_gripper(env):
+    """environment_state = nut position 3, rotation 6, handle - end-effector 3, nut rotation in the gripper's
+    frame 6; while the expert carries the nut it moves in the world but stays still in the gripper."""
+    expert = NoisyExpert(long_square_expert, 0.0, seed=0)
+    obs, _ = env.reset(seed=0)
+    state = obs["environment_state"]
+    np.testing.assert_allclose(state[9:12], env.handle_position - env.eef_position, atol=1e-6)
+    relative = env.eef_rotation.T @ env.nut_rotation
+    np.testing.assert_allclose(state[12:], relative[:, :2].T.reshape(6), atol=1e-6)
+    carried = []
+    while len(carried) < 15:
+        obs, _, terminated, truncated, _ = env.step(expert(env))
+        assert not (terminated or truncated)
+        if SCRIPT[env.expert_state.index] == ("carry", 0):  # on its way to the first peg, the nut in the gripper
+            carried.append(obs["environment_state"])
+    carried = np.stack(carried)  # (15, 18)
+    assert np.linalg.norm(carried[-1, :3] - carried[0, :3]) > 0.02  # the nut travels ...
+    assert np.linalg.norm(carried[:, 9:12], axis=1).max() < 0.03  # ... with its handle between the fingers
+    assert np.abs(carried[:, 12:] - carried[0, 12:]).max() < 0.05  # and turns with the gripper
 
 
 def test_same_seed_same_episode_and_seeds_differ(env):
@@ -136,13 +157,13 @@ def test_lerobot_builds_the_env_from_its_config():
 
     cfg = make_env_config("long_square", episode_length=4)
     assert {k: v.shape for k, v in env_to_policy_features(cfg).items()} == {
-        "action": (7,), "observation.state": (25,), "observation.environment_state": (9,)
+        "action": (7,), "observation.state": (25,), "observation.environment_state": (18,)
     }
     vec = make_env(cfg, n_envs=1)["long_square"][0]
     obs, _ = vec.reset(seed=[0])
     batch = preprocess_observation(obs)
     assert {k: tuple(v.shape) for k, v in batch.items()} == {
-        "observation.state": (1, 25), "observation.environment_state": (1, 9)
+        "observation.state": (1, 25), "observation.environment_state": (1, 18)
     }
     for _ in range(4):
         obs, _, terminated, truncated, info = vec.step(np.zeros((1, 7), np.float32))

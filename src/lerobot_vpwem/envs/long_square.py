@@ -26,7 +26,8 @@ the two answers differ only in where the nut goes, not in whether the robot move
 
 Observation (``obs_type``): ``agent_pos`` = proprio (joint positions 7, joint velocities 7,
 end-effector position 3 and rotation 6 (two columns of its matrix: no quaternion sign flips), gripper
-fingers 2) and ``environment_state`` = the nut's position 3 and rotation 6; ``pixels_agent_pos`` gives
+fingers 2) and ``environment_state`` = the nut's position 3 and rotation 6, the handle's offset from the
+end-effector 3 and the nut's rotation in the end-effector's frame 6; ``pixels_agent_pos`` gives
 ``pixels`` = {``agentview``, ``eye_in_hand``} RGB images and the same ``agent_pos``.
 
 Actions are robosuite's default Panda controller (OSC pose, delta input): 3 position deltas, 3
@@ -78,7 +79,16 @@ PROPRIO_NAMES = (
     + [f"eef_rot_{i}" for i in range(6)]
     + ["gripper_0", "gripper_1"]
 )
-ENV_STATE_NAMES = ["nut_x", "nut_y", "nut_z"] + [f"nut_rot_{i}" for i in range(6)]
+# The nut's pose, then where it is relative to the gripper (as robomimic's Square object observation adds
+# nut-to-eef): the handle minus the end-effector (world frame) and the nut's rotation in the end-effector's
+# frame. Both are functions of poses already observed, but products of rotations and offsets that a small
+# policy otherwise has to learn before it can grasp a 1 cm handle.
+ENV_STATE_NAMES = (
+    ["nut_x", "nut_y", "nut_z"]
+    + [f"nut_rot_{i}" for i in range(6)]
+    + ["handle_to_eef_x", "handle_to_eef_y", "handle_to_eef_z"]
+    + [f"nut_rot_in_eef_{i}" for i in range(6)]
+)
 ACTION_NAMES = ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]
 
 # The task's steps in order (``LongHorizonSquare.stage`` indexes them; "done" is success).
@@ -314,8 +324,14 @@ class LongHorizonSquare(gym.Env):
             # robosuite renders OpenGL-style (bottom row first).
             obs["pixels"] = {camera_key(c): np.ascontiguousarray(raw[f"{c}_image"][::-1]) for c in CAMERAS}
         else:
+            nut_rotation = self.nut_rotation
             obs["environment_state"] = np.concatenate(
-                [self.nut_position, rotation_6d(self.nut_rotation)]
+                [
+                    self.nut_position,
+                    rotation_6d(nut_rotation),
+                    self.handle_position - self.eef_position,
+                    rotation_6d(self.eef_rotation.T @ nut_rotation),
+                ]
             ).astype(np.float32)
         return obs
 
