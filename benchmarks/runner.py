@@ -20,6 +20,9 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.types import FeatureType
+from lerobot.envs.factory import make_env_config
+from lerobot.envs.utils import env_to_policy_features
 from tqdm import tqdm
 
 from lerobot_vpwem.envs.collect import collect_dataset
@@ -236,11 +239,32 @@ def _warn_if_flags_changed(recorded: dict, flags: list[str], label: str, out: Pa
 def _dataset(task: Task, budget: Budget, out: Path, results: dict) -> Path:
     root = out / "data" / f"{task.name}_{budget.episodes}"
     if root.exists() and str(root) in results["datasets"]:
+        check_dataset_matches_env(root, task)
         return root
     shutil.rmtree(root, ignore_errors=True)
     root, expert_success = collect_dataset(task.env_type, root, budget.episodes, seed=0, **task.env)
     results["datasets"][str(root)] = {"task": task.name, "episodes": budget.episodes, "expert_success": expert_success}
     return root
+
+
+def check_dataset_matches_env(root: Path, task: Task) -> None:
+    """A cached dataset must hold the state and action shapes that the task's env gives now: an env that
+    gained observation features since the dataset was collected would otherwise train on the old ones and
+    fail (or worse) in ``lerobot-eval``. Images are not compared (the env reports them channel-first)."""
+    recorded = json.loads((root / "meta" / "info.json").read_text())["features"]
+    wanted = {
+        key: tuple(feature.shape)
+        for key, feature in env_to_policy_features(make_env_config(task.env_type, **task.env)).items()
+        if feature.type is not FeatureType.VISUAL
+    }
+    stale = {key: (recorded.get(key, {}).get("shape"), list(shape)) for key, shape in wanted.items()
+             if tuple(recorded.get(key, {}).get("shape", ())) != shape}
+    if stale:
+        raise SystemExit(
+            f"{root} was collected with other observation or action shapes than the {task.env_type!r} env gives now "
+            f"(feature: [recorded, now]: {stale}); its finished runs were measured on them too. "
+            "Pass a fresh --out to collect and train anew."
+        )
 
 
 def summarise(results: dict, tasks: list[str], steps: int, seeds: tuple[int, ...]) -> list[dict]:

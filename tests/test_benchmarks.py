@@ -176,6 +176,22 @@ def test_a_variant_name_that_variants_could_not_select_is_refused():
         runner.Variant("DP-VPWEM recall, no dropout")
 
 
+def test_a_cached_dataset_with_other_observation_shapes_than_the_env_is_refused(tmp_path):
+    """E.g. an env that gained observation features since its dataset was collected into the same --out."""
+    task = baselines_cue_recall.TASK
+    features = {
+        key: {"shape": list(feature.shape)}
+        for key, feature in runner.env_to_policy_features(runner.make_env_config(task.env_type, **task.env)).items()
+    }
+    (tmp_path / "meta").mkdir()
+    (tmp_path / "meta" / "info.json").write_text(json.dumps({"features": features}))
+    runner.check_dataset_matches_env(tmp_path, task)  # what the env gives now: reused
+    features["observation.state"]["shape"][0] -= 1
+    (tmp_path / "meta" / "info.json").write_text(json.dumps({"features": features}))
+    with pytest.raises(SystemExit, match=r"observation.state.*Pass a fresh --out"):
+        runner.check_dataset_matches_env(tmp_path, task)
+
+
 def test_memory_probe_separation_is_leave_one_out_nearest_centroid_and_relative_shift():
     labels = torch.tensor([0, 0, 1, 1, 2, 2])
     centres = torch.tensor([[0.0, 10.0], [10.0, 0.0], [0.0, -10.0]])

@@ -80,23 +80,26 @@ def test_reset_shapes_and_config_features_agree(env):
 
 def test_the_nut_is_also_observed_relative_to_the_gripper(env):
     """environment_state = nut position 3, rotation 6, handle - end-effector 3, nut rotation in the gripper's
-    frame 6; while the expert carries the nut it moves in the world but stays still in the gripper."""
+    frame 6. While the expert lifts the nut (turning its handle toward the robot) and carries it to the first
+    peg, the nut moves and turns in the world but stays still in the gripper."""
     expert = NoisyExpert(long_square_expert, 0.0, seed=0)
     obs, _ = env.reset(seed=0)
     state = obs["environment_state"]
     np.testing.assert_allclose(state[9:12], env.handle_position - env.eef_position, atol=1e-6)
     relative = env.eef_rotation.T @ env.nut_rotation
     np.testing.assert_allclose(state[12:], relative[:, :2].T.reshape(6), atol=1e-6)
-    carried = []
-    while len(carried) < 15:
+    held = []
+    while env.expert_state is None or SCRIPT[env.expert_state.index] != ("lower", 0):
         obs, _, terminated, truncated, _ = env.step(expert(env))
-        assert not (terminated or truncated)
-        if SCRIPT[env.expert_state.index] == ("carry", 0):  # on its way to the first peg, the nut in the gripper
-            carried.append(obs["environment_state"])
-    carried = np.stack(carried)  # (15, 18)
-    assert np.linalg.norm(carried[-1, :3] - carried[0, :3]) > 0.02  # the nut travels ...
-    assert np.linalg.norm(carried[:, 9:12], axis=1).max() < 0.03  # ... with its handle between the fingers
-    assert np.abs(carried[:, 12:] - carried[0, 12:]).max() < 0.05  # and turns with the gripper
+        assert not (terminated or truncated), "the expert did not reach the first peg"
+        if SCRIPT[env.expert_state.index] in (("lift", 0), ("carry", 0)):
+            held.append(obs["environment_state"])
+    held = np.stack(held)  # (frames, 18)
+    assert len(held) >= 20
+    assert np.linalg.norm(held[-1, :3] - held[0, :3]) > 0.1  # the nut travels
+    assert np.abs(held[:, 3:9] - held[0, 3:9]).max() > 0.3  # and turns in the world
+    assert np.linalg.norm(held[:, 9:12], axis=1).max() < 0.03  # with its handle between the fingers
+    assert np.abs(held[:, 12:] - held[0, 12:]).max() < 0.03  # and still in the gripper's frame
 
 
 def test_same_seed_same_episode_and_seeds_differ(env):

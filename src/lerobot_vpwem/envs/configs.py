@@ -164,8 +164,8 @@ def _long_square_features_map() -> dict[str, str]:
 class LongSquareEnv(_TaskKnobsEnv):
     """Long-horizon Square on robosuite 1.5.1 (Panda, NutAssemblySquare); see ``envs/long_square.py``.
 
-    ``agent_pos`` mode gives proprio (``observation.state``) and the nut's pose
-    (``observation.environment_state``); ``pixels_agent_pos`` gives the ``agentview`` and ``eye_in_hand``
+    ``agent_pos`` mode gives proprio (``observation.state``) and the nut's pose and its pose relative to the
+    gripper (``observation.environment_state``, 18); ``pixels_agent_pos`` gives the ``agentview`` and ``eye_in_hand``
     cameras (``observation.images.<camera>``) and proprio. Needs ``pip install -e ".[robosuite]"``.
     """
 
