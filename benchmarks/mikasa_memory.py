@@ -137,16 +137,17 @@ VPWEM_ENCODER_GRAD = Variant(
     "DP-VPWEM memory batch-norm + recall + memory fusion + encoder grad",
     (*VPWEM_RECALL_FUSION.flags, "--policy.memory_encoder_grad=true"),
 )
-# The memory holds the cue on every seed of the row above, yet success stays near 0.5: 30 % of its training
-# samples (memory_dropout's default) teach the denoiser to act without the memory. Train it on all of them.
-VPWEM_NO_DROPOUT = Variant(
-    "DP-VPWEM memory batch-norm + recall + memory fusion + encoder grad + no memory dropout",
-    (*VPWEM_ENCODER_GRAD.flags, "--policy.memory_dropout=0"),
+# The memory holds the cue on every seed of the row above, yet success stays near 0.5: how much of it is
+# memory dropout (memory_dropout's default 0.3 of the training samples act without the memory)?
+VPWEM_NO_DROPOUT, VPWEM_DROPOUT_HALF = (
+    Variant(f"DP-VPWEM memory batch-norm + recall + memory fusion + encoder grad + memory dropout {rate}",
+            (*VPWEM_ENCODER_GRAD.flags, f"--policy.memory_dropout={rate}"))
+    for rate in (0, 0.5)
 )
 DELAY_TASKS = ("gap5", "gap30", "gap100", "gap300", "long")
 MEMORY_FIXES = [
     VPWEM_BN, VPWEM_COND, VPWEM_RECALL, VPWEM_RESIDUAL, VPWEM_RECALL_COND, VPWEM_RECALL_FUSION, VPWEM_ENCODER_GRAD,
-    VPWEM_BN_ENCODER_GRAD, VPWEM_NO_DROPOUT,
+    VPWEM_BN_ENCODER_GRAD, VPWEM_NO_DROPOUT, VPWEM_DROPOUT_HALF,
 ]
 VARIANTS = {
     name: [VPWEM, *MEMORY_FIXES, *([INPUT_CACHE] if name in DELAY_TASKS else []), MEMORY_OFF] for name in TASKS
