@@ -28,6 +28,7 @@ from lerobot_vpwem.envs.long_square import (
     PROPRIO_NAMES,
     STAGES,
     LongHorizonSquare,
+    rotation_6d,
     target_peg_for,
 )
 from lerobot_vpwem.envs.long_square_expert import SCRIPT, long_square_expert
@@ -86,8 +87,7 @@ def test_the_nut_is_also_observed_relative_to_the_gripper(env):
     obs, _ = env.reset(seed=0)
     state = obs["environment_state"]
     np.testing.assert_allclose(state[9:12], env.handle_position - env.eef_position, atol=1e-6)
-    relative = env.eef_rotation.T @ env.nut_rotation
-    np.testing.assert_allclose(state[12:], relative[:, :2].T.reshape(6), atol=1e-6)
+    np.testing.assert_allclose(state[12:], rotation_6d(env.eef_rotation.T @ env.nut_rotation), atol=1e-6)
     held = []
     while env.expert_state is None or SCRIPT[env.expert_state.index] != ("lower", 0):
         obs, _, terminated, truncated, _ = env.step(expert(env))

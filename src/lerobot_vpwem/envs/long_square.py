@@ -81,8 +81,9 @@ PROPRIO_NAMES = (
 )
 # The nut's pose, then where it is relative to the gripper (robosuite's own object observation has a
 # nut-to-eef pose too, there the nut's centre in the gripper frame): the handle minus the end-effector
-# (world frame) and the nut's rotation in the end-effector's frame. Both are functions of poses already observed, but products of rotations and offsets that a small
-# policy otherwise has to learn before it can grasp a 1 cm handle.
+# (world frame) and the nut's rotation in the end-effector's frame. Both are functions of poses already
+# observed, but products of rotations and offsets that a small policy otherwise has to learn before it can
+# grasp a 1 cm handle.
 ENV_STATE_NAMES = (
     ["nut_x", "nut_y", "nut_z"]
     + [f"nut_rot_{i}" for i in range(6)]
