@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 from lerobot.configs.policies import PreTrainedConfig
@@ -12,12 +13,13 @@ import lerobot_vpwem  # noqa: F401  (registers the vpwem / mail_vpwem policy typ
 
 def load_policy(path: Path, **config_overrides):
     """``config_overrides`` replace saved config fields before the policy is built (e.g. an inference-only
-    ``n_action_steps``). Returns (policy in eval mode, preprocessor, postprocessor)."""
+    ``n_action_steps``), and the config is validated again with them. Returns (policy in eval mode,
+    preprocessor, postprocessor)."""
     config = PreTrainedConfig.from_pretrained(path)
-    for name, value in config_overrides.items():
+    for name in config_overrides:
         if not hasattr(config, name):
             raise ValueError(f"{config.type!r} configs have no field {name!r}.")
-        setattr(config, name, value)
+    config = dataclasses.replace(config, **config_overrides)
     policy = get_policy_class(config.type).from_pretrained(path, config=config)
     preprocessor, postprocessor = make_pre_post_processors(config, pretrained_path=str(path))
     policy.eval()

@@ -11,8 +11,13 @@ which tells a memory failure from a control failure:
 
 It also counts the episodes whose arm moved (any action component above 0.5 in magnitude; the expert holds
 still with noise 0.1) before the cubes appeared: a lurch on a guessed direction, which an action chunk
-executed open-loop across that step produces. ``--n-action-steps`` replans at another rate than the
-checkpoint's (an inference-only setting), so one checkpoint can be compared both ways.
+executed open-loop across that step produces. And it records which cube the arm first heads for: the cube
+whose direction (in the table plane, from where the end-effector was when the cubes appeared) best matches
+its displacement ``HEADING_STEPS`` steps later. A wrong first heading is a wrong decision at the frame where
+the memory must be read; a right heading that ends elsewhere is a later drift.
+
+``--n-action-steps`` replans at another rate than the checkpoint's and ``--memory-guidance-scale`` guides the
+denoiser by the memory (inference-only settings), so one checkpoint can be compared both ways.
 
     python benchmarks/mikasa_outcomes.py --policy-path outputs/.../pretrained_model --task stock_cue_visible
 
@@ -40,6 +45,22 @@ from lerobot_vpwem.envs.mikasa import GOAL_THRESH, MikasaRememberColor
 
 OUTCOMES = ("success", "rested on another cube", "ended nearest a wrong cube", "stopped short", "moving at the end")
 EARLY_MOVE = 0.5  # |action| above this before the cubes appear counts as a move
+HEADING_STEPS = 3  # steps after the cubes appear at which the heading is read (the expert arrives within ~12)
+HEADING_MIN_MOVE = 0.01  # m; a smaller displacement has no heading
+
+
+def first_heading(start: np.ndarray, now: np.ndarray, cubes: np.ndarray) -> int | None:
+    """The cube the end-effector heads for: start, now (3,) end-effector positions, cubes (n_cubes, 3).
+
+    Compares directions in the table (x, y) plane; None when the end-effector moved less than
+    ``HEADING_MIN_MOVE`` there.
+    """
+    moved = (now - start)[:2]
+    if np.linalg.norm(moved) < HEADING_MIN_MOVE:
+        return None
+    to_cubes = cubes[:, :2] - start[:2]  # (n_cubes, 2)
+    cosine = to_cubes @ moved / (np.linalg.norm(to_cubes, axis=1) * np.linalg.norm(moved) + 1e-9)
+    return int(np.argmax(cosine))
 
 
 def outcome(final_distances: np.ndarray, target: int, info: dict) -> str:
@@ -61,7 +82,12 @@ def rollout(policy, preprocessor, postprocessor, env: MikasaRememberColor, seed:
     obs, _ = env.reset(seed=seed)
     policy.reset()
     moved_early = False
+    start = heading = None
     for _ in range(env.episode_length):
+        if env.t == env.manipulation_start:
+            start = env.tcp_position
+        if env.t == env.manipulation_start + HEADING_STEPS:
+            heading = first_heading(start, env.tcp_position, env.cube_positions())
         batch = {key: np.asarray(value)[None] for key, value in obs.items()}  # a batch of one env
         batch = preprocessor({**preprocess_observation(batch), "task": [env.task_description]})
         action = postprocessor(policy.select_action(batch)).numpy()[0]  # (4,)
@@ -75,22 +101,34 @@ def rollout(policy, preprocessor, postprocessor, env: MikasaRememberColor, seed:
         "outcome": outcome(distances, env.target_index, info),
         "distance_to_cued_cube": round(float(distances[env.target_index]), 4),
         "moved_before_cubes_appeared": moved_early,
+        "first_heading": "none" if heading is None else "cued cube" if heading == env.target_index else "wrong cube",
     }
+
+
+HEADINGS = ("cued cube", "wrong cube", "none")
 
 
 def summarise(episodes: list[dict]) -> dict:
     counts = Counter(e["outcome"] for e in episodes)
+    headings = Counter((e["outcome"], e["first_heading"]) for e in episodes)
     return {
         "episodes": len(episodes),
         "rates": {name: counts[name] / len(episodes) for name in OUTCOMES},
+        "first_heading": {
+            name: {heading: headings[name, heading] / len(episodes) for heading in HEADINGS} for name in OUTCOMES
+        },
         "moved_before_cubes_appeared": sum(e["moved_before_cubes_appeared"] for e in episodes) / len(episodes),
     }
 
 
 def table(summary: dict) -> str:
-    lines = ["| outcome | fraction of episodes |", "|---|---|"]
-    lines += [f"| {name} | {rate:.2f} |" for name, rate in summary["rates"].items()]
-    lines.append(f"| (moved before the cubes appeared) | {summary['moved_before_cubes_appeared']:.2f} |")
+    """One row per outcome; the heading columns split its fraction by the cube the arm first headed for."""
+    lines = ["| outcome | fraction of episodes | " + " | ".join(f"first headed for: {h}" for h in HEADINGS) + " |",
+             "|---|---|" + "---|" * len(HEADINGS)]
+    for name, rate in summary["rates"].items():
+        split = " | ".join(f"{summary['first_heading'][name][h]:.2f}" for h in HEADINGS)
+        lines.append(f"| {name} | {rate:.2f} | {split} |")
+    lines.append(f"| (moved before the cubes appeared) | {summary['moved_before_cubes_appeared']:.2f} |" + " |" * len(HEADINGS))
     return "\n".join(lines) + f"\n\n{summary['episodes']} episodes\n"
 
 
@@ -101,12 +139,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--seed", type=int, default=EVAL_SEED, help="first env seed; also seeds the diffusion noise")
     parser.add_argument("--n-action-steps", type=int, default=None, help="replan every this many steps (default: saved)")
+    parser.add_argument("--memory-guidance-scale", type=float, default=None,
+                        help="classifier-free guidance on the episodic memory (default: saved)")
     parser.add_argument("--out", type=Path, default=Path("outputs/mikasa_outcomes"))
     args = parser.parse_args(argv)
     task = TASKS[args.task]
     if "obs_type" in task.env:
         raise SystemExit(f"--task {args.task} is a camera task; this tool rolls out state-mode tasks only.")
-    overrides = {} if args.n_action_steps is None else {"n_action_steps": args.n_action_steps}
+    overrides = {
+        name: value
+        for name, value in (("n_action_steps", args.n_action_steps), ("memory_guidance_scale", args.memory_guidance_scale))
+        if value is not None
+    }
     policy, preprocessor, postprocessor = load_policy(args.policy_path, **overrides)
     env = MikasaRememberColor(render_mode=None, **task.env)
     torch.manual_seed(args.seed)
@@ -116,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
         env.close()
     summary = summarise(episodes)
     setup = {"policy_path": str(args.policy_path), "task": args.task, "env": task.env, "seed": args.seed,
-             "n_action_steps": policy.config.n_action_steps}
+             "n_action_steps": policy.config.n_action_steps, "memory_guidance_scale": policy.config.memory_guidance_scale}
     report = table(summary)
     print(report)
     args.out.mkdir(parents=True, exist_ok=True)

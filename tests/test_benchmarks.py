@@ -379,6 +379,15 @@ def test_mikasa_outcome_sorts_a_failed_episode_by_how_it_ended(distances, info, 
     assert mikasa_outcomes.outcome(np.array(distances), 0, info) == expected
 
 
+def test_first_heading_is_the_cube_the_end_effector_moves_toward_in_the_table_plane():
+    cubes = np.array([[0.3, 0.0, 0.02], [0.0, 0.3, 0.02], [-0.3, 0.0, 0.02]])
+    start = np.array([0.0, 0.0, 0.2])
+    assert mikasa_outcomes.first_heading(start, np.array([0.05, 0.01, 0.05]), cubes) == 0
+    assert mikasa_outcomes.first_heading(start, np.array([-0.01, 0.04, 0.2]), cubes) == 1
+    assert mikasa_outcomes.first_heading(start, np.array([-0.02, -0.01, 0.1]), cubes) == 2
+    assert mikasa_outcomes.first_heading(start, np.array([0.005, 0.0, 0.0]), cubes) is None  # only went down
+
+
 @pytest.mark.skipif(mikasa_skip_reason() is not None, reason=str(mikasa_skip_reason()))
 def test_mikasa_outcomes_rolls_a_saved_checkpoint_and_overrides_its_replanning(tmp_path):
     shapes = {"observation.state": (25,), "observation.environment_state": (15,), "action": (4,)}  # cue visible
@@ -402,8 +411,13 @@ def test_mikasa_outcomes_rolls_a_saved_checkpoint_and_overrides_its_replanning(t
     assert [e["seed"] for e in result["per_episode"]] == [10_000, 10_001]
     assert sum(result["rates"].values()) == pytest.approx(1.0)
     assert all(e["outcome"] in mikasa_outcomes.OUTCOMES for e in result["per_episode"])
+    assert all(e["first_heading"] in mikasa_outcomes.HEADINGS for e in result["per_episode"])
+    for name, rate in result["rates"].items():
+        assert sum(result["first_heading"][name].values()) == pytest.approx(rate)
     assert "| stopped short |" in (out / "outcomes.md").read_text()
     with pytest.raises(ValueError, match="no field 'n_action_stepz'"):
         checkpoints.load_policy(tmp_path / "model", n_action_stepz=1)
+    with pytest.raises(ValueError, match="n_action_steps"):  # overrides are validated with the saved fields
+        checkpoints.load_policy(tmp_path / "model", n_action_steps=1000)
     with pytest.raises(SystemExit, match="camera task"):
         mikasa_outcomes.main(["--policy-path", str(tmp_path / "model"), "--task", "rgb"])

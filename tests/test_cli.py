@@ -55,7 +55,9 @@ def test_train_resume_and_eval_through_the_cli(tmp_path, obs_type):
         weights = load_file(out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")
         assert int(weights["ema.num_updates"]) == 6
 
-    info = cli_eval(tmp_path, checkpoint, f"--env.obs_type={obs_type}", "--eval.n_episodes=3")
+    # an inference-only override on the saved config, as a user would pass it (agent_pos only: one is enough)
+    guidance = ["--policy.memory_guidance_scale=2"] if obs_type == "agent_pos" else []
+    info = cli_eval(tmp_path, checkpoint, f"--env.obs_type={obs_type}", "--eval.n_episodes=3", *guidance)
     metrics = info["per_task"][0]["metrics"]
     assert info["overall"]["n_episodes"] == 3 and len(metrics["successes"]) == 3
     # CueRecall pays 1 only at a success: the returns must agree with the success flags.

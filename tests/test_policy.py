@@ -317,6 +317,41 @@ def test_ptp_select_action_remembers_what_it_returned():
         tiny_config(n_obs_steps=1, ptp_num_samples=2)
 
 
+def test_memory_guidance_zero_acts_without_the_memory_and_one_with_it():
+    """Two episodes whose last frames are the same but whose pushed (earlier) frames differ: their memories
+    differ, their working windows do not. Guidance 0 is the memory-less prediction (both act the same under the
+    same noise), 1 reads the memory (they do not)."""
+    policy = tiny_policy().eval()
+    config = policy.config
+    shared = [frame(1) for _ in range(config.n_obs_steps)]
+    episodes = [[frame(1) for _ in range(3 * config.subsample_ratio)] + shared for _ in range(2)]
+
+    def act(episode: list[dict], scale: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """(memory (1, M, D), chunk (1, T_a, A)) after observing the episode, under fixed diffusion noise."""
+        config.memory_guidance_scale = scale
+        policy.reset()
+        for obs in episode:
+            policy.observe(obs)
+        torch.manual_seed(0)
+        return policy.episodic_memory, policy._denoise()
+
+    memories, without = zip(*(act(episode, 0.0) for episode in episodes))
+    assert not torch.allclose(memories[0], memories[1])
+    torch.testing.assert_close(without[0], without[1])
+    with_memory = [act(episode, 1.0)[1] for episode in episodes]
+    assert not torch.allclose(with_memory[0], with_memory[1])
+    assert not torch.allclose(act(episodes[0], 3.0)[1], with_memory[0])
+
+
+def test_memory_guidance_needs_a_denoiser_trained_without_the_memory_sometimes():
+    with pytest.raises(ValueError, match="memory_dropout"):
+        tiny_config(memory_guidance_scale=2.0, memory_dropout=0.0)
+    with pytest.raises(ValueError, match="use_episodic_memory"):
+        tiny_config(memory_guidance_scale=2.0, use_episodic_memory=False)
+    with pytest.raises(ValueError, match=">= 0"):
+        tiny_config(memory_guidance_scale=-1.0)
+
+
 def test_optimiser_groups_give_the_compressor_its_own_learning_rate():
     policy = tiny_policy(compressor_lr_scale=10.0, optimizer_lr=1e-3)
     rest, compressor = policy.get_optim_params()

@@ -118,6 +118,12 @@ class MemoryPolicyConfig(PreTrainedConfig):
     # trick) or "first" (exactly what inference pushes). Inference always pushes the segment's first frame.
     memory_frame_choice: str = "random"
     memory_dropout: float = 0.3  # whole-set zeroing of the episodic memory per training sample
+    # Classifier-free guidance on the episodic memory (inference only; 1 = off, the paper). Memory dropout
+    # trains the denoiser with and without the memory, so every denoising step can extrapolate from the
+    # memory-less prediction through the memory-conditioned one: prediction = without + w * (with - without).
+    # w > 1 sharpens what the memory decides (which cube, which peg) when the denoiser reads it only weakly.
+    # Costs a second denoiser pass per step; needs a checkpoint trained with `memory_dropout` > 0.
+    memory_guidance_scale: float = 1.0
     # Learning rate of the compressor relative to `optimizer_lr` (its own AdamW parameter group).
     compressor_lr_scale: float = 1.0
     # Truncated back-propagation through the last K compressor passes a training sample replays (0 = the
@@ -256,6 +262,7 @@ class MemoryPolicyConfig(PreTrainedConfig):
             "memory_carry": self.memory_carry,
             "compressor_bptt_pushes": self.compressor_bptt_pushes > 0,
             "memory_recall_weight": self.memory_recall_weight > 0,
+            "memory_guidance_scale": self.memory_guidance_scale != 1.0,
         }
         enabled = [name for name, on in memory_only.items() if on]
         _require(
@@ -266,6 +273,12 @@ class MemoryPolicyConfig(PreTrainedConfig):
         _choice("noise_scheduler_type", self.noise_scheduler_type, NOISE_SCHEDULERS)
         _choice("prediction_type", self.prediction_type, ("epsilon", "sample"))
         _require(0.0 <= self.memory_dropout < 1.0, f"`memory_dropout` must be in [0, 1), got {self.memory_dropout}.")
+        _require(self.memory_guidance_scale >= 0, f"`memory_guidance_scale` must be >= 0, got {self.memory_guidance_scale}.")
+        _require(
+            self.memory_guidance_scale == 1.0 or self.memory_dropout > 0,
+            "`memory_guidance_scale` != 1 extrapolates from the memory-less prediction, which only training with "
+            "`memory_dropout` > 0 teaches: use a checkpoint trained with memory dropout, or keep the scale at 1.",
+        )
         _require(self.compressor_lr_scale > 0, f"`compressor_lr_scale` must be > 0, got {self.compressor_lr_scale}.")
         _require(self.compressor_bptt_pushes >= 0, f"`compressor_bptt_pushes` must be >= 0, got {self.compressor_bptt_pushes}.")
         _require(self.memory_recall_weight >= 0, f"`memory_recall_weight` must be >= 0, got {self.memory_recall_weight}.")

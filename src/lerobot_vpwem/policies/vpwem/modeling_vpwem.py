@@ -569,14 +569,22 @@ class VpwemPolicy(PreTrainedPolicy):
         episodic = self.episodic_memory
         condition = model.denoiser.encode_condition(memory.window, episodic).repeat_interleave(n_samples, dim=0)
         batch_size = condition.shape[0]
+        guidance = self.config.memory_guidance_scale
+        if guidance != 1.0:  # rows [with memory; without], the latter zeroed as memory dropout zeroes it
+            without = model.denoiser.encode_condition(memory.window, torch.zeros_like(episodic))
+            condition = torch.cat([condition, without.repeat_interleave(n_samples, dim=0)])  # (2 B n, M + L, D)
         sample = torch.randn(
             batch_size, self.config.n_action_tokens, self.config.action_feature.shape[0],
             device=condition.device, dtype=condition.dtype,
         )
         self.noise_scheduler.set_timesteps(self.config.num_inference_steps or self.config.num_train_timesteps)
         for step in self.noise_scheduler.timesteps:
-            steps = torch.full((batch_size,), int(step), device=condition.device, dtype=torch.long)
-            prediction = model.denoiser(sample, steps, condition)
+            steps = torch.full((condition.shape[0],), int(step), device=condition.device, dtype=torch.long)
+            if guidance == 1.0:
+                prediction = model.denoiser(sample, steps, condition)
+            else:
+                with_memory, without_memory = model.denoiser(sample.repeat(2, 1, 1), steps, condition).chunk(2)
+                prediction = without_memory + guidance * (with_memory - without_memory)
             sample = self.noise_scheduler.step(prediction, step, sample).prev_sample
         return sample
 
