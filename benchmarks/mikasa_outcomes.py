@@ -44,6 +44,7 @@ from mikasa_memory import TASKS
 from lerobot_vpwem.envs.mikasa import GOAL_THRESH, MikasaRememberColor
 
 OUTCOMES = ("success", "rested on another cube", "ended nearest a wrong cube", "stopped short", "moving at the end")
+HEADINGS = ("cued cube", "wrong cube", "none")  # the cube the arm first heads for
 EARLY_MOVE = 0.5  # |action| above this before the cubes appear counts as a move
 HEADING_STEPS = 3  # steps after the cubes appear at which the heading is read (the expert arrives within ~12)
 HEADING_MIN_MOVE = 0.01  # m; a smaller displacement has no heading
@@ -103,9 +104,6 @@ def rollout(policy, preprocessor, postprocessor, env: MikasaRememberColor, seed:
         "moved_before_cubes_appeared": moved_early,
         "first_heading": "none" if heading is None else "cued cube" if heading == env.target_index else "wrong cube",
     }
-
-
-HEADINGS = ("cued cube", "wrong cube", "none")
 
 
 def summarise(episodes: list[dict]) -> dict:

@@ -121,8 +121,9 @@ class MemoryPolicyConfig(PreTrainedConfig):
     # Classifier-free guidance on the episodic memory (inference only; 1 = off, the paper). Memory dropout
     # trains the denoiser with and without the memory, so every denoising step can extrapolate from the
     # memory-less prediction through the memory-conditioned one: prediction = without + w * (with - without).
-    # w > 1 sharpens what the memory decides (which cube, which peg) when the denoiser reads it only weakly.
-    # Costs a second denoiser pass per step; needs a checkpoint trained with `memory_dropout` > 0.
+    # w > 1 pushes harder toward what the memory decides (which cube, which peg). On MIKASA `stock` w = 3 lowered
+    # success (docs/memory_sweep.md), so it is off. A second denoiser pass per step; needs a checkpoint
+    # trained with `memory_dropout` > 0.
     memory_guidance_scale: float = 1.0
     # Learning rate of the compressor relative to `optimizer_lr` (its own AdamW parameter group).
     compressor_lr_scale: float = 1.0
