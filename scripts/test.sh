@@ -14,4 +14,13 @@ if ! bash scripts/install_robosuite.sh "$(dirname "$(dirname "$PY")")"; then
   echo "WARNING: scripts/install_robosuite.sh failed; the robosuite tests will be skipped." >&2
 fi
 export HF_HUB_OFFLINE=1 WANDB_MODE=disabled
+# Most of the suite's time is spent in single-threaded subprocesses (lerobot-train / lerobot-eval / the
+# simulators), so tests run in parallel, one worker per core (at most 4, to bound memory), each torch on one
+# thread so the workers do not oversubscribe the cores. VPWEM_TEST_WORKERS=1 runs them one at a time.
+CORES="$(nproc)"
+WORKERS="${VPWEM_TEST_WORKERS:-$(( CORES < 4 ? CORES : 4 ))}"
+if [ "$WORKERS" -gt 1 ]; then
+  export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"
+  exec "$PY" -m pytest tests -q -n "$WORKERS" "$@"
+fi
 exec "$PY" -m pytest tests -q "$@"
