@@ -14,9 +14,10 @@ if ! bash scripts/install_robosuite.sh "$(dirname "$(dirname "$PY")")"; then
   echo "WARNING: scripts/install_robosuite.sh failed; the robosuite tests will be skipped." >&2
 fi
 export HF_HUB_OFFLINE=1 WANDB_MODE=disabled
-# Most of the suite's time is spent in single-threaded subprocesses (lerobot-train / lerobot-eval / the
-# simulators), so tests run in parallel, one worker per core (at most 4, to bound memory), each torch on one
-# thread so the workers do not oversubscribe the cores. VPWEM_TEST_WORKERS=1 runs them one at a time.
+# Most of the suite's time goes to subprocesses (lerobot-train / lerobot-eval / the simulators) that keep about
+# one core busy (a test takes about as long beside a second worker as alone), so tests run in parallel, one
+# worker per core, at most 4 (each worker starts its own torch subprocesses), each torch on one thread so the
+# workers do not oversubscribe the cores. VPWEM_TEST_WORKERS=1 runs them one at a time.
 CORES="$(nproc)"
 WORKERS="${VPWEM_TEST_WORKERS:-$(( CORES < 4 ? CORES : 4 ))}"
 if [ "$WORKERS" -gt 1 ]; then
