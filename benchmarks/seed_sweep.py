@@ -99,6 +99,16 @@ HYPOTHESES = [
         "DP-VPWEM memory batch-norm + encoder grad + gate + BPTT 20",
         (*BN_ENCODER_GRAD, "--policy.memory_gate=true", "--policy.compressor_bptt_pushes=20"),
     ),
+    # Gate + BPTT carries the cue when a loss asks the memory for it directly (benchmarks/compressor_copy.py), but in
+    # the policy the denoiser's loss alone does so on some seeds only: add the recall loss as that direct signal.
+    *(
+        Variant(
+            f"DP-VPWEM memory batch-norm + encoder grad + gate + BPTT 20 + {name}",
+            (*BN_ENCODER_GRAD, "--policy.memory_gate=true", "--policy.compressor_bptt_pushes=20",
+             "--policy.memory_recall_weight=1", f"--policy.memory_recall_target={target}"),
+        )
+        for name, target in (("recall", "frame"), ("residual recall", "residual"))
+    ),
     # A training signal for keeping every pushed frame: reconstruct a random pushed frame from the memory
     # (nn/recall.py), alone and with the gradient through the recurrence.
     Variant("DP-VPWEM memory batch-norm + recall", (*MEMORY_BATCH_NORM, "--policy.memory_recall_weight=1")),

@@ -82,6 +82,20 @@ def test_paper_memory_flags_select_the_paper_and_a_row_s_later_flags_override_th
     assert row.memory_norm == "batch" and row.trains_encoder_through_memory
 
 
+@pytest.mark.parametrize("variant", seed_sweep.HYPOTHESES, ids=lambda variant: variant.slug)
+def test_every_seed_sweep_hypothesis_parses_into_a_valid_policy_config_on_each_task(variant):
+    """A row whose flags its policy type rejects (an unknown field, a combination the config refuses) would
+    fail only after its dataset was collected; this catches it in a fraction of a second."""
+    import draccus
+    from lerobot.configs.policies import PreTrainedConfig
+
+    config_class = PreTrainedConfig.get_choice_class(variant.policy_type)
+    for task in seed_sweep.TASKS.values():
+        flags = variant.all_flags(seed_sweep.BENCHMARK.base_flags, task)
+        config = draccus.parse(config_class, args=["--" + f.removeprefix("--policy.") for f in flags])
+        assert config.max_history_frames == task.env["episode_length"]  # the task's flags reached it
+
+
 def test_a_resumed_run_with_other_flags_is_reported_not_retrained(tmp_path, capsys):
     recorded = {"flags": ["--policy.dim_model=64", "--policy.frozen_encoder_path=/stage1"]}
     runner._warn_if_flags_changed(recorded, ["--policy.dim_model=64"], "DP-VPWEM seed 1", tmp_path)
