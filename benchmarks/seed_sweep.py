@@ -57,6 +57,8 @@ BUDGETS = {
     "quick": Budget(episodes=60, steps=1500, batch_size=32, seeds=SEEDS, eval_episodes=50),
 }
 MEMORY_OFF = ("--policy.use_episodic_memory=false",)
+# The defaults + the write gate + BPTT through the 20 pushes before the go step at delay 100.
+GATE_BPTT = (*BN_ENCODER_GRAD, "--policy.memory_gate=true", "--policy.compressor_bptt_pushes=20")
 HYPOTHESES = [
     Variant("DP-VPWEM"),  # the paper's recipe, as in the CueRecall baselines table
     Variant("DP (memory off)", MEMORY_OFF),
@@ -95,17 +97,13 @@ HYPOTHESES = [
     # memory at the go step before anything has learned to keep it; alone and with the gradient through the
     # recurrence, which lets the gate learn what to keep.
     Variant("DP-VPWEM memory batch-norm + encoder grad + gate", (*BN_ENCODER_GRAD, "--policy.memory_gate=true")),
-    Variant(
-        "DP-VPWEM memory batch-norm + encoder grad + gate + BPTT 20",
-        (*BN_ENCODER_GRAD, "--policy.memory_gate=true", "--policy.compressor_bptt_pushes=20"),
-    ),
+    Variant("DP-VPWEM memory batch-norm + encoder grad + gate + BPTT 20", GATE_BPTT),
     # Gate + BPTT carries the cue when a loss asks the memory for it directly (benchmarks/compressor_copy.py), but in
     # the policy the denoiser's loss alone does so on some seeds only: add the recall loss as that direct signal.
     *(
         Variant(
             f"DP-VPWEM memory batch-norm + encoder grad + gate + BPTT 20 + {name}",
-            (*BN_ENCODER_GRAD, "--policy.memory_gate=true", "--policy.compressor_bptt_pushes=20",
-             "--policy.memory_recall_weight=1", f"--policy.memory_recall_target={target}"),
+            (*GATE_BPTT, "--policy.memory_recall_weight=1", f"--policy.memory_recall_target={target}"),
         )
         for name, target in (("recall", "frame"), ("residual recall", "residual"))
     ),

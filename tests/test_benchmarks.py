@@ -69,15 +69,18 @@ def test_vpwem_family_variants_get_the_base_and_task_flags_their_config_has():
     assert runner.Variant("DP (memory off)").slug == "dp_memory_off"
 
 
-def test_paper_memory_flags_select_the_paper_and_a_row_s_later_flags_override_them():
+def _parse_policy_flags(flags, policy_type="vpwem"):
+    """The policy config that a benchmark's ``--policy.*`` flags give ``lerobot-train``."""
     import draccus
+    from lerobot.configs.policies import PreTrainedConfig
 
-    from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig
+    config_class = PreTrainedConfig.get_choice_class(policy_type)
+    return draccus.parse(config_class, args=["--" + f.removeprefix("--policy.") for f in flags])
 
-    def parse(flags):
-        return draccus.parse(VpwemConfig, args=["--" + f.removeprefix("--policy.") for f in flags])
 
-    paper, row = parse(PAPER_MEMORY_FLAGS), parse([*PAPER_MEMORY_FLAGS, *BN_ENCODER_GRAD])
+def test_paper_memory_flags_select_the_paper_and_a_row_s_later_flags_override_them():
+    paper = _parse_policy_flags(PAPER_MEMORY_FLAGS)
+    row = _parse_policy_flags([*PAPER_MEMORY_FLAGS, *BN_ENCODER_GRAD])
     assert paper.memory_norm == "none" and not paper.trains_encoder_through_memory
     assert row.memory_norm == "batch" and row.trains_encoder_through_memory
 
@@ -86,13 +89,8 @@ def test_paper_memory_flags_select_the_paper_and_a_row_s_later_flags_override_th
 def test_every_seed_sweep_hypothesis_parses_into_a_valid_policy_config_on_each_task(variant):
     """A row whose flags its policy type rejects (an unknown field, a combination the config refuses) would
     fail only after its dataset was collected; this catches it in a fraction of a second."""
-    import draccus
-    from lerobot.configs.policies import PreTrainedConfig
-
-    config_class = PreTrainedConfig.get_choice_class(variant.policy_type)
     for task in seed_sweep.TASKS.values():
-        flags = variant.all_flags(seed_sweep.BENCHMARK.base_flags, task)
-        config = draccus.parse(config_class, args=["--" + f.removeprefix("--policy.") for f in flags])
+        config = _parse_policy_flags(variant.all_flags(seed_sweep.BENCHMARK.base_flags, task), variant.policy_type)
         assert config.max_history_frames == task.env["episode_length"]  # the task's flags reached it
 
 
