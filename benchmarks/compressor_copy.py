@@ -45,6 +45,7 @@ class Variant:
     cache_size: int = 8
     bptt_pushes: int = 0
     gate: bool = False
+    full_first_write: bool = False  # the gate's first pass writes in full (not blended into the empty memory)
 
 
 VARIANTS = {
@@ -53,6 +54,8 @@ VARIANTS = {
     "22 pushes + BPTT 20": Variant(bptt_pushes=20),
     "22 pushes + gate": Variant(gate=True),
     "22 pushes + gate + BPTT 20": Variant(bptt_pushes=20, gate=True),
+    "22 pushes + gate, full first write": Variant(gate=True, full_first_write=True),
+    "22 pushes + gate, full first write + BPTT 20": Variant(bptt_pushes=20, gate=True, full_first_write=True),
     "22 pushes + cache 24": Variant(cache_size=24),
 }
 
@@ -95,7 +98,7 @@ def run(variant: Variant, seed: int, steps: int) -> dict:
     task = CopyTask(variant, generator)
     compressor = ContextualMemoryCompressor(
         DIM, LAYERS, TOKENS, variant.cache_size, HEADS, DROPOUT,
-        gate_timescale=variant.pushes if variant.gate else None,
+        gate_timescale=variant.pushes if variant.gate else None, full_first_write=variant.full_first_write,
     )
     readout = nn.Sequential(nn.BatchNorm1d(TOKENS * DIM), nn.Linear(TOKENS * DIM, N_CUES))
     optimizer = torch.optim.AdamW([*compressor.parameters(), *readout.parameters()], lr=1e-3)

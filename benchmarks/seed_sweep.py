@@ -98,6 +98,12 @@ HYPOTHESES = [
     # recurrence, which lets the gate learn what to keep.
     Variant("DP-VPWEM memory batch-norm + encoder grad + gate", (*BN_ENCODER_GRAD, "--policy.memory_gate=true")),
     Variant("DP-VPWEM memory batch-norm + encoder grad + gate + BPTT 20", GATE_BPTT),
+    # On the seeds where gate + BPTT fails the cue barely moves the memory even while it is still in the observation
+    # cache: the first pass (the cue frame) is blended into the empty-memory constant. Write it in full instead.
+    Variant(
+        "DP-VPWEM memory batch-norm + encoder grad + gate (full first write) + BPTT 20",
+        (*GATE_BPTT, "--policy.memory_gate_first_write=full"),
+    ),
     # Gate + BPTT carries the cue when a loss asks the memory for it directly (benchmarks/compressor_copy.py), but in
     # the policy the denoiser's loss alone does so on some seeds only: add the recall loss as that direct signal.
     *(

@@ -8,10 +8,11 @@ from lerobot_vpwem.nn.compressor import ContextualMemoryCompressor, fifo_append
 DIM, TOKENS, CACHE, LAYERS = 16, 2, 4, 2
 
 
-def make_compressor(mode="output", seed=0, carry=False, gate_timescale=None):
+def make_compressor(mode="output", seed=0, carry=False, gate_timescale=None, full_first_write=False):
     torch.manual_seed(seed)
     return ContextualMemoryCompressor(
-        DIM, LAYERS, TOKENS, CACHE, heads=2, dropout=0.0, cache_mode=mode, carry=carry, gate_timescale=gate_timescale
+        DIM, LAYERS, TOKENS, CACHE, heads=2, dropout=0.0, cache_mode=mode, carry=carry, gate_timescale=gate_timescale,
+        full_first_write=full_first_write,
     ).eval()
 
 
@@ -148,7 +149,11 @@ def test_carry_feeds_the_previous_output_to_the_next_pass():
         make_compressor("input", carry=True)
 
 
-@pytest.mark.parametrize("options", [{"carry": True}, {"gate_timescale": 20}, {"carry": True, "gate_timescale": 20}])
+@pytest.mark.parametrize(
+    "options",
+    [{"carry": True}, {"gate_timescale": 20}, {"carry": True, "gate_timescale": 20},
+     {"gate_timescale": 20, "full_first_write": True}],
+)
 def test_recurrent_options_forward_matches_step_by_step_pushes(options):
     compressor = make_compressor(**options)
     if compressor.write_gate is not None:  # a trained gate: the keep gate depends on both of its inputs
@@ -208,6 +213,25 @@ def test_write_gate_blends_each_pass_into_the_previous_memory_with_chrono_time_c
         _, memories = unroll(compressor, frames)
         differences[name] = (memories[-1][0] - memories[-1][1]).abs().max().item()
     assert differences["plain"] < 1e-5 < 1e-3 < differences["gated"], differences
+
+
+def test_full_first_write_makes_a_rows_first_pass_the_memory_and_blends_every_later_one():
+    """The empty memory holds nothing written: with ``full_first_write`` the first pass's output is the memory
+    (the cue frame is not diluted by the empty-memory constant), and from the second pass on the gate blends."""
+    compressor = make_compressor(gate_timescale=20, full_first_write=True)
+    state = compressor.empty_state(2)
+    timestep, both = torch.zeros(2, dtype=torch.long), torch.ones(2, dtype=torch.bool)
+    first = compressor.push(state, torch.randn(2, DIM), timestep, torch.tensor([True, False]))
+    _, output = compressor.compress(first.obs_cache, first.obs_valid, state.summaries, state.summary_valid)
+    torch.testing.assert_close(first.memory[0], output[0])
+    torch.testing.assert_close(first.memory[1], state.memory[1])  # a row that did not push keeps the empty memory
+    second = compressor.push(first, torch.randn(2, DIM), timestep + 1, both)
+    _, output = compressor.compress(second.obs_cache, second.obs_valid, first.summaries, first.summary_valid)
+    keep = torch.sigmoid(compressor.write_gate.bias)
+    torch.testing.assert_close(second.memory[0], keep * first.memory[0] + (1 - keep) * output[0])  # a second pass
+    torch.testing.assert_close(second.memory[1], output[1])  # row 1's first pass
+    with pytest.raises(ValueError, match="gate_timescale"):
+        ContextualMemoryCompressor(DIM, LAYERS, TOKENS, CACHE, heads=2, dropout=0.0, full_first_write=True)
 
 
 def test_bptt_pushes_change_the_gradient_not_the_memory():

@@ -18,7 +18,9 @@ With a write gate (``gate_timescale``) the episodic memory is a gated running st
 output: memory_tau = k * memory_{tau-1} + (1 - k) * out_tau, with a per-feature keep gate k computed from both
 and initialised to keep features over 2..T passes (:func:`chrono_gate`). What a pass wrote then decays slowly
 instead of having to be re-selected, and the denoiser can discover an old frame's content in the memory
-before the compressor has learned to keep it.
+before the compressor has learned to keep it. With ``full_first_write`` a row's first pass writes its output
+in full instead of blending it into the empty-memory constant (nothing was written before it), so the first
+frame pushed (where a cue usually is) starts as the whole memory rather than the 1 - k share of it.
 
 Cached tensors are detached: history reaches the present only through cached embeddings, not through
 back-propagation in time, unless training asks for truncated back-propagation through the last K replayed
@@ -131,12 +133,15 @@ class ContextualMemoryCompressor(nn.Module):
         cache_mode: str = "output",
         carry: bool = False,
         gate_timescale: int | None = None,
+        full_first_write: bool = False,
     ):
         super().__init__()
         if cache_mode not in ("output", "input"):
             raise ValueError(f"cache_mode must be 'output' or 'input', got {cache_mode!r}.")
         if carry and cache_mode != "output":
             raise ValueError("carry reads the previous pass's output from the summary cache: use cache_mode='output'.")
+        if full_first_write and gate_timescale is None:
+            raise ValueError("full_first_write changes how the write gate treats a row's first pass: set gate_timescale.")
         self.dim, self.n_tokens, self.cache_size, self.cache_mode = dim, n_tokens, cache_size, cache_mode
         self.queries = nn.Parameter(torch.randn(n_tokens, dim) * dim**-0.5)
         self.time_embedding = DiffusionSinusoidalPosEmb(dim)
@@ -147,6 +152,7 @@ class ContextualMemoryCompressor(nn.Module):
         self.out_proj = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, dim))
         self.carry_norm = nn.LayerNorm(dim) if carry else None
         self.write_gate = None if gate_timescale is None else chrono_gate(dim, gate_timescale)
+        self.full_first_write = full_first_write
 
     # --- state handling -------------------------------------------------------------------------------
     def empty_state(self, batch_size: int) -> CompressorState:
@@ -263,6 +269,8 @@ class ContextualMemoryCompressor(nn.Module):
         memory = self.out_proj(self.out_norm(x))
         if self.write_gate is not None and previous is not None:
             keep = torch.sigmoid(self.write_gate(torch.cat([previous, memory], dim=-1)))  # (B, M, D) in (0, 1)
+            if self.full_first_write:  # no summary cached yet: this is the row's first pass, nothing to keep
+                keep = keep * summary_valid.any(dim=1)[:, None, None].to(keep.dtype)
             memory = keep * previous + (1 - keep) * memory
         return torch.stack(cached), memory
 
