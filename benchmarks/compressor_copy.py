@@ -54,8 +54,8 @@ VARIANTS = {
     "22 pushes + BPTT 20": Variant(bptt_pushes=20),
     "22 pushes + gate": Variant(gate=True),
     "22 pushes + gate + BPTT 20": Variant(bptt_pushes=20, gate=True),
-    "22 pushes + gate, full first write": Variant(gate=True, full_first_write=True),
-    "22 pushes + gate, full first write + BPTT 20": Variant(bptt_pushes=20, gate=True, full_first_write=True),
+    "22 pushes + gate (full first write)": Variant(gate=True, full_first_write=True),
+    "22 pushes + gate (full first write) + BPTT 20": Variant(bptt_pushes=20, gate=True, full_first_write=True),
     "22 pushes + cache 24": Variant(cache_size=24),
 }
 
