@@ -237,8 +237,9 @@ def test_compressor_copy_puts_the_cue_in_the_first_frames_and_the_loss_past_the_
     distance = (first[:, None] - (task.trajectory[0] + task.cues)[None]).norm(dim=-1)  # (64, cues)
     assert torch.equal(distance.argmin(1), cue)  # frame 0 carries the row's cue (jitter is far smaller)
     assert timesteps[valid].max() == 5 * compressor_copy.FRAME_STRIDE
-    result = compressor_copy.run(compressor_copy.VARIANTS["22 pushes + gate + BPTT 20"], seed=0, steps=2)
+    result = compressor_copy.run(compressor_copy.VARIANTS["22 pushes + gate (full first write) + BPTT 20"], seed=0, steps=2)
     assert set(result["after"]) == {"cue_accuracy", "cue_shift"} and result["steps"] == 2
+    assert not [name for name in compressor_copy.VARIANTS if "," in name]  # --variants splits on commas
 
 
 def test_memory_probe_runs_on_a_saved_checkpoint(tmp_path):
