@@ -59,6 +59,7 @@ BUDGETS = {
 MEMORY_OFF = ("--policy.use_episodic_memory=false",)
 # The defaults + the write gate + BPTT through the 20 pushes before the go step at delay 100.
 GATE_BPTT = (*BN_ENCODER_GRAD, "--policy.memory_gate=true", "--policy.compressor_bptt_pushes=20")
+GATE_FULL_FIRST_WRITE = (*GATE_BPTT, "--policy.memory_gate_first_write=full")
 HYPOTHESES = [
     Variant("DP-VPWEM"),  # the paper's recipe, as in the CueRecall baselines table
     Variant("DP (memory off)", MEMORY_OFF),
@@ -100,9 +101,13 @@ HYPOTHESES = [
     Variant("DP-VPWEM memory batch-norm + encoder grad + gate + BPTT 20", GATE_BPTT),
     # On the seeds where gate + BPTT fails the cue barely moves the memory even while it is still in the observation
     # cache: the first pass (the cue frame) is blended into the empty-memory constant. Write it in full instead.
-    Variant(
-        "DP-VPWEM memory batch-norm + encoder grad + gate (full first write) + BPTT 20",
-        (*GATE_BPTT, "--policy.memory_gate_first_write=full"),
+    *(
+        Variant(
+            f"{family} memory batch-norm + encoder grad + gate (full first write) + BPTT 20",
+            GATE_FULL_FIRST_WRITE,
+            policy_type=policy_type,
+        )
+        for family, policy_type in (("DP-VPWEM", "vpwem"), ("MaIL-VPWEM", "mail_vpwem"))
     ),
     # Gate + BPTT carries the cue when a loss asks the memory for it directly (benchmarks/compressor_copy.py), but in
     # the policy the denoiser's loss alone does so on some seeds only: add the recall loss as that direct signal.
