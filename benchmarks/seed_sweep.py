@@ -100,7 +100,12 @@ HYPOTHESES = [
     Variant("DP-VPWEM memory batch-norm + encoder grad + gate", (*BN_ENCODER_GRAD, "--policy.memory_gate=true")),
     Variant("DP-VPWEM memory batch-norm + encoder grad + gate + BPTT 20", GATE_BPTT),
     # On the seeds where gate + BPTT fails the cue barely moves the memory even while it is still in the observation
-    # cache: the first pass (the cue frame) is blended into the empty-memory constant. Write it in full instead.
+    # cache: the first pass (the cue frame) is blended into the empty-memory constant. Write it in full instead;
+    # without BPTT too (in the copy task the full first write keeps the cue through training without it).
+    Variant(
+        "DP-VPWEM memory batch-norm + encoder grad + gate (full first write)",
+        (*BN_ENCODER_GRAD, "--policy.memory_gate=true", "--policy.memory_gate_first_write=full"),
+    ),
     *(
         Variant(
             f"{family} memory batch-norm + encoder grad + gate (full first write) + BPTT 20",
