@@ -57,9 +57,11 @@ BUDGETS = {
     "quick": Budget(episodes=60, steps=1500, batch_size=32, seeds=SEEDS, eval_episodes=50),
 }
 MEMORY_OFF = ("--policy.use_episodic_memory=false",)
-# The defaults + the write gate + BPTT through the 20 pushes before the go step at delay 100.
-GATE_BPTT = (*BN_ENCODER_GRAD, "--policy.memory_gate=true", "--policy.compressor_bptt_pushes=20")
-GATE_FULL_FIRST_WRITE = (*GATE_BPTT, "--policy.memory_gate_first_write=full")
+# The defaults + the write gate, its first pass blended into the empty-memory constant (as the gate rows were
+# first run) or written in full (the gate's default since); + BPTT through the 20 pushes before the go step.
+GATE_BLEND = (*BN_ENCODER_GRAD, "--policy.memory_gate=true", "--policy.memory_gate_first_write=blend")
+GATE_FULL = (*BN_ENCODER_GRAD, "--policy.memory_gate=true", "--policy.memory_gate_first_write=full")
+BPTT_20 = "--policy.compressor_bptt_pushes=20"
 HYPOTHESES = [
     Variant("DP-VPWEM"),  # the paper's recipe, as in the CueRecall baselines table
     Variant("DP (memory off)", MEMORY_OFF),
@@ -97,19 +99,16 @@ HYPOTHESES = [
     # keep gate initialised to time constants of 2..T passes (`memory_gate`), so the cue's write is still in the
     # memory at the go step before anything has learned to keep it; alone and with the gradient through the
     # recurrence, which lets the gate learn what to keep.
-    Variant("DP-VPWEM memory batch-norm + encoder grad + gate", (*BN_ENCODER_GRAD, "--policy.memory_gate=true")),
-    Variant("DP-VPWEM memory batch-norm + encoder grad + gate + BPTT 20", GATE_BPTT),
+    Variant("DP-VPWEM memory batch-norm + encoder grad + gate", GATE_BLEND),
+    Variant("DP-VPWEM memory batch-norm + encoder grad + gate + BPTT 20", (*GATE_BLEND, BPTT_20)),
     # On the seeds where gate + BPTT fails the cue barely moves the memory even while it is still in the observation
     # cache: the first pass (the cue frame) is blended into the empty-memory constant. Write it in full instead;
     # without BPTT too (in the copy task the full first write keeps the cue through training without it).
-    Variant(
-        "DP-VPWEM memory batch-norm + encoder grad + gate (full first write)",
-        (*BN_ENCODER_GRAD, "--policy.memory_gate=true", "--policy.memory_gate_first_write=full"),
-    ),
+    Variant("DP-VPWEM memory batch-norm + encoder grad + gate (full first write)", GATE_FULL),
     *(
         Variant(
             f"{family} memory batch-norm + encoder grad + gate (full first write) + BPTT 20",
-            GATE_FULL_FIRST_WRITE,
+            (*GATE_FULL, BPTT_20),
             policy_type=policy_type,
         )
         for family, policy_type in (("DP-VPWEM", "vpwem"), ("MaIL-VPWEM", "mail_vpwem"))
@@ -119,7 +118,7 @@ HYPOTHESES = [
     *(
         Variant(
             f"DP-VPWEM memory batch-norm + encoder grad + gate + BPTT 20 + {name}",
-            (*GATE_BPTT, "--policy.memory_recall_weight=1", f"--policy.memory_recall_target={target}"),
+            (*GATE_BLEND, BPTT_20, "--policy.memory_recall_weight=1", f"--policy.memory_recall_target={target}"),
         )
         for name, target in (("recall", "frame"), ("residual recall", "residual"))
     ),

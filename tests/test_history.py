@@ -53,7 +53,7 @@ def test_too_few_slots_keep_the_newest_segments():
 @pytest.mark.parametrize(
     "n_obs,options",
     [(1, {}), (2, {}), (3, {}), (2, {"memory_carry": True}), (2, {"memory_gate": True}),
-     (2, {"memory_carry": True, "memory_gate": True})],
+     (2, {"memory_gate": True, "memory_gate_first_write": "blend"}), (2, {"memory_carry": True, "memory_gate": True})],
 )
 def test_inference_memory_equals_training_memory(n_obs, options):
     """Unrolling select_action's caches frame by frame gives the episodic memory that training computes

@@ -223,8 +223,6 @@ def test_config_rejects_bad_values():
         tiny_config(memory_carry=True, summary_cache_mode="input")
     with pytest.raises(ValueError, match="memory_gate_first_write"):
         tiny_config(memory_gate=True, memory_gate_first_write="replace")
-    with pytest.raises(ValueError, match="set `memory_gate=true`"):
-        tiny_config(memory_gate_first_write="full")
     for memory_only in ({"memory_gate": True}, {"memory_carry": True}, {"compressor_bptt_pushes": 4}, {"memory_recall_weight": 1.0}):
         with pytest.raises(ValueError, match=f"`{next(iter(memory_only))}` only act on the episodic memory"):
             tiny_config(use_episodic_memory=False, **memory_only)
@@ -377,10 +375,11 @@ def test_memory_gate_adds_a_trained_write_gate_initialised_to_the_training_push_
     loss, _ = policy(train_batch(policy, batch_size=8))
     loss.backward()
     assert gate.weight.grad is not None and gate.weight.grad.abs().sum() > 0
-    assert "| memory write gate (`memory_gate`) | on |" in memory_card_section(policy.config)
-    full = tiny_policy(memory_gate=True, memory_gate_first_write="full")
-    assert full.model.compressor.full_first_write and not policy.model.compressor.full_first_write
-    assert "| memory write gate (`memory_gate`) | on, first write in full |" in memory_card_section(full.config)
+    assert "| memory write gate (`memory_gate`) | on, first write in full |" in memory_card_section(policy.config)
+    assert policy.model.compressor.full_first_write  # the default: a row's first pass is the memory
+    blend = tiny_policy(memory_gate=True, memory_gate_first_write="blend")
+    assert not blend.model.compressor.full_first_write
+    assert "| memory write gate (`memory_gate`) | on, first write blended |" in memory_card_section(blend.config)
 
 
 def test_memory_batch_norm_is_the_default_and_reads_a_normalised_memory():

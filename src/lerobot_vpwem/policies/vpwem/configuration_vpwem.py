@@ -114,10 +114,10 @@ class MemoryPolicyConfig(PreTrainedConfig):
     # (chrono initialisation), so a frame's content stays in the memory long after it left the caches
     # (False = the paper: the memory is the last pass's output).
     memory_gate: bool = False
-    # How the gate treats a row's first pass: "blend" it into the learned empty-memory constant like every later
-    # pass, or write it in "full" (nothing was written before it), so the first pushed frame starts as the whole
-    # memory instead of a (1 - keep) share of it. Needs `memory_gate`.
-    memory_gate_first_write: str = "blend"
+    # How the gate treats a row's first pass: write it in "full" (nothing was written before it), so the first
+    # pushed frame starts as the whole memory, or "blend" it into the learned empty-memory constant like every
+    # later pass (a (1 - keep) share of it; the gate as first built). Only read with `memory_gate`.
+    memory_gate_first_write: str = "full"
     subsample_ratio: int = 5  # one memory frame per segment of this many frames (paper: 5 MIKASA / 20 others)
     # With dense histories, which frame of a segment is pushed in training: "random" (the paper's robustness
     # trick) or "first" (exactly what inference pushes). Inference always pushes the segment's first frame.
@@ -253,11 +253,6 @@ class MemoryPolicyConfig(PreTrainedConfig):
         _choice("memory_recall_target", self.memory_recall_target, RECALL_TARGETS)
         _choice("memory_norm", self.memory_norm, MEMORY_NORMS)
         _choice("memory_gate_first_write", self.memory_gate_first_write, GATE_FIRST_WRITES)
-        _require(
-            self.memory_gate_first_write == "blend" or self.memory_gate,
-            f"`memory_gate_first_write={self.memory_gate_first_write!r}` changes the write gate's first pass, "
-            "but `memory_gate=false` has no gate: set `memory_gate=true` or drop it.",
-        )
         _choice("memory_fusion", self.memory_fusion, MEMORY_FUSIONS)
         _require(
             not (self.memory_encoder_grad and self.frozen_encoder_path is not None),

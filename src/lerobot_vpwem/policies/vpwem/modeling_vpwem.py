@@ -66,7 +66,7 @@ class VpwemModel(nn.Module):
                 cache_mode=config.summary_cache_mode,
                 carry=config.memory_carry,
                 gate_timescale=max(config.max_memory_frames, 2) if config.memory_gate else None,
-                full_first_write=config.memory_gate_first_write == "full",
+                full_first_write=config.memory_gate and config.memory_gate_first_write == "full",
             )
             if config.use_episodic_memory
             else None
@@ -600,7 +600,7 @@ def memory_card_section(config: VpwemConfig) -> str:
          if c.use_episodic_memory else "off (memory-less baseline)"),
         ("subsample ratio r (one memory frame per r frames)", c.subsample_ratio),
         ("summary cache", c.summary_cache_mode + (", memory carried between passes" if c.memory_carry else "")),
-        ("memory write gate (`memory_gate`)", ("on" + (", first write in full" if c.memory_gate_first_write == "full" else ""))
+        ("memory write gate (`memory_gate`)", f"on, first write {'in full' if c.memory_gate_first_write == 'full' else 'blended'}"
          if c.memory_gate and c.use_episodic_memory else "off"),
         ("memory normalisation (`memory_norm`)", c.memory_norm if c.use_episodic_memory else "-"),
         ("encoder trained through the memory", "yes" if c.trains_encoder_through_memory else "no"),
