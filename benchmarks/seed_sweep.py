@@ -59,8 +59,9 @@ BUDGETS = {
 MEMORY_OFF = ("--policy.use_episodic_memory=false",)
 # The defaults + the write gate, its first pass blended into the empty-memory constant (as the gate rows were
 # first run) or written in full (the gate's default since); + BPTT through the 20 pushes before the go step.
-GATE_BLEND = (*BN_ENCODER_GRAD, "--policy.memory_gate=true", "--policy.memory_gate_first_write=blend")
-GATE_FULL = (*BN_ENCODER_GRAD, "--policy.memory_gate=true", "--policy.memory_gate_first_write=full")
+GATE = (*BN_ENCODER_GRAD, "--policy.memory_gate=true")
+GATE_BLEND = (*GATE, "--policy.memory_gate_first_write=blend")
+GATE_FULL = (*GATE, "--policy.memory_gate_first_write=full")
 BPTT_20 = "--policy.compressor_bptt_pushes=20"
 HYPOTHESES = [
     Variant("DP-VPWEM"),  # the paper's recipe, as in the CueRecall baselines table
