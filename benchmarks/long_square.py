@@ -4,7 +4,9 @@ Task ``lhsq`` (``--env.type=long_square``, state mode, ``lerobot_vpwem/envs/long
 the square peg, rest at home, then move it to the peg farther from where it started: once the robot is home
 only the first ~30 frames (before the nut is lifted) tell the target peg. Strict staged success; a policy
 that gets every step right but guesses the peg scores 1/2 of the episodes it completes. Episodes are capped
-at 400 steps (the noisy expert needs ~290 on average; 57 of 60 of its episodes succeed).
+at 400 steps (the noisy expert needs ~290 on average; 57 of 60 of its episodes succeed). The demos are the
+expert's successes only: a failed attempt is discarded and the next env seed tried (the smoke budget, whose
+episodes are too short to finish, keeps every episode).
 
 Every run is ``lerobot-vpwem-train`` (the same losses as ``lerobot-train``, faster here; ``--trainer`` picks
 another) then ``lerobot-eval`` on env seeds disjoint from the demos'.
@@ -32,7 +34,7 @@ BUDGETS = {
         env={"episode_length": 30},
     ),
     # Sized for 2 CPU cores: one run (train + a 20-episode eval) takes ~10 min.
-    "quick": Budget(episodes=50, steps=1500, batch_size=32, seeds=(1, 2, 3), eval_episodes=20),
+    "quick": Budget(episodes=50, steps=1500, batch_size=32, seeds=(1, 2, 3), eval_episodes=20, successful_demos_only=True),
 }
 # The MIKASA CPU configuration, replanning every 8 steps (motions here last tens of steps, and a 400-step
 # episode would otherwise cost 200 chunk samplings) with 10 DDIM steps at inference.

@@ -89,6 +89,7 @@ class Budget:
     eval_episodes: int
     flags: tuple[str, ...] = ()  # policy flags for every run of this budget, after the variant's
     env: dict = field(default_factory=dict)  # env knobs for this budget's data and evals, over the task's
+    successful_demos_only: bool = False  # demos = the expert's successes only (``collect_dataset(successes_only=)``)
 
 
 def parse_args(
@@ -164,6 +165,7 @@ def run(
         recorded = done.get((task.name, variant.name, seed, budget.steps))
         if recorded is not None:
             _warn_if_flags_changed(recorded, flags, label, out)
+            _warn_if_dataset_changed(recorded, _dataset_root(task, budget, out), label, out)
             continue
         dataset = _dataset(task, budget, out, results)
         results_path.write_text(json.dumps(results, indent=2))
@@ -236,14 +238,36 @@ def _warn_if_flags_changed(recorded: dict, flags: list[str], label: str, out: Pa
         )
 
 
+def _warn_if_dataset_changed(recorded: dict, root: Path, label: str, out: Path) -> None:
+    """Like ``_warn_if_flags_changed`` for the demos: a run is reused by (task, variant, seed, steps), so a
+    run trained on another demo count or selection (``--episodes``, ``successful_demos_only``) says so."""
+    if Path(recorded["dataset"]).name != root.name:
+        print(
+            f"[runner] {out / 'results.json'} holds {label} trained on {Path(recorded['dataset']).name}, not "
+            f"{root.name}; reporting it as recorded. Pass another --out to train it on {root.name}."
+        )
+
+
+def _dataset_root(task: Task, budget: Budget, out: Path) -> Path:
+    suffix = "_successes" if budget.successful_demos_only else ""
+    return out / "data" / f"{task.name}_{budget.episodes}{suffix}"
+
+
 def _dataset(task: Task, budget: Budget, out: Path, results: dict) -> Path:
-    root = out / "data" / f"{task.name}_{budget.episodes}"
+    root = _dataset_root(task, budget, out)
     if root.exists() and str(root) in results["datasets"]:
         check_dataset_matches_env(root, task)
         return root
     shutil.rmtree(root, ignore_errors=True)
-    root, expert_success = collect_dataset(task.env_type, root, budget.episodes, seed=0, **task.env)
-    results["datasets"][str(root)] = {"task": task.name, "episodes": budget.episodes, "expert_success": expert_success}
+    root, expert_success = collect_dataset(
+        task.env_type, root, budget.episodes, seed=0, successes_only=budget.successful_demos_only, **task.env
+    )
+    results["datasets"][str(root)] = {
+        "task": task.name,
+        "episodes": budget.episodes,
+        "expert_success": expert_success,
+        "successes_only": budget.successful_demos_only,
+    }
     return root
 
 
@@ -341,7 +365,7 @@ def report(results: dict, summary: list[dict], out: Path, title: str) -> str:
         f"{budget['batch_size']} per run, training seeds {list(budget['seeds'])}, {budget['eval_episodes']} eval "
         f"episodes per run (env seeds {setup['eval_env_seeds']}); {setup['machine']}. Expert success on the demos: "
         + ", ".join(
-            f"{d['task']} {d['expert_success']:.2f}"
+            f"{d['task']} {d['expert_success']:.2f}" + (" (its successes kept)" if d.get("successes_only") else "")
             for d in results["datasets"].values()
             if d["task"] in {row["task"] for row in summary} and d["episodes"] == budget["episodes"]
         )

@@ -4,6 +4,7 @@
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -92,6 +93,18 @@ def test_every_seed_sweep_hypothesis_parses_into_a_valid_policy_config_on_each_t
     for task in seed_sweep.TASKS.values():
         config = _parse_policy_flags(variant.all_flags(seed_sweep.BENCHMARK.base_flags, task), variant.policy_type)
         assert config.max_history_frames == task.env["episode_length"]  # the task's flags reached it
+
+
+def test_a_resumed_run_trained_on_other_demos_is_reported_not_retrained(tmp_path, capsys):
+    task, budget = long_square.TASKS["lhsq"], long_square.BUDGETS["quick"]
+    root = runner._dataset_root(task, budget, tmp_path)
+    assert budget.successful_demos_only and root.name == "lhsq_50_successes"
+    assert runner._dataset_root(task, replace(budget, successful_demos_only=False), tmp_path).name == "lhsq_50"
+    runner._warn_if_dataset_changed({"dataset": str(root)}, root, "DP seed 1", tmp_path)
+    assert capsys.readouterr().out == ""
+    for other in ("lhsq_50", "lhsq_200_successes"):  # every demo (failures included); another demo count
+        runner._warn_if_dataset_changed({"dataset": f"/elsewhere/data/{other}"}, root, "DP seed 1", tmp_path)
+        assert f"trained on {other}, not lhsq_50_successes" in capsys.readouterr().out
 
 
 def test_a_resumed_run_with_other_flags_is_reported_not_retrained(tmp_path, capsys):

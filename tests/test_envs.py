@@ -307,6 +307,37 @@ def test_collect_reacher_roundtrip(tmp_path):
     np.testing.assert_allclose(ds[0]["observation.state"].numpy(), obs["agent_pos"], rtol=1e-6)
 
 
+def test_successes_only_keeps_the_experts_successful_episodes_and_tries_the_next_seed_after_a_failure(tmp_path):
+    noise = 3.0  # the CueRecall expert then succeeds from env seeds 1, 6 and 9 only among 0-9
+    succeeded = [
+        seed for seed in range(10)
+        if rollout(CueRecall(), NoisyExpert(cue_recall_expert, noise, seed=seed), seed)[1][-1]["is_success"]
+    ]
+    assert succeeded == [1, 6, 9]
+    # From seed 6, two episodes: seeds 6 (kept), 7, 8 (discarded) and 9 (kept), the most that 2 episodes may try.
+    root, rate = collect_dataset(
+        "cue_recall", tmp_path / "ds", 2, seed=6, noise=noise, successes_only=True, progress=False
+    )
+    assert rate == 0.5
+    ds = read_dataset(root, "local/cue_recall")
+    assert ds.num_episodes == 2
+    for episode, seed in enumerate([6, 9]):  # episode i is the i-th successful seed, frame for frame
+        observations, _ = rollout(CueRecall(), NoisyExpert(cue_recall_expert, noise, seed=seed), seed)
+        start = ds.meta.episodes[episode]["dataset_from_index"]
+        stored = np.stack([ds[start + t]["observation.state"].numpy() for t in range(len(observations) - 1)])
+        np.testing.assert_allclose(stored, np.stack([o["agent_pos"] for o in observations[:-1]]), rtol=1e-6)
+
+
+def test_successes_only_gives_up_after_twice_the_episodes_in_attempts_and_names_the_fix(tmp_path, capsys):
+    # Env seeds 2-5 all fail at noise 3.0 (see the test above): 2 episodes get 4 attempts, none succeeds.
+    with pytest.raises(RuntimeError, match=r"succeeded on 0 of 4 attempts \(env seeds 2\.\.5, noise 3\.0\).*lower --noise"):
+        collect_dataset("cue_recall", tmp_path / "ds", 2, seed=2, noise=3.0, successes_only=True, progress=False)
+    flags = ["--env.type=cue_recall", "--episodes=2", "--seed=2", "--noise=3", "--successes_only=true",
+             f"--root={tmp_path / 'cli'}", "--progress=false"]
+    assert main(flags) == 1
+    assert "--successes_only=false" in capsys.readouterr().err
+
+
 def test_collect_cli_takes_lerobot_eval_env_flags(tmp_path, capsys):
     ok = ["--env.type=cue_recall", "--env.cue_steps=1", "--episodes=2", f"--root={tmp_path / 'ok'}", "--progress=false"]
     assert main(ok) == 0

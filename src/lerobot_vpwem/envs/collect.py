@@ -1,14 +1,16 @@
 """Collect scripted-expert demonstrations of the bundled memory tasks into a local LeRobotDataset (v3).
 
 The env is built from the same ``EnvConfig`` that ``lerobot-eval --env.type=...`` uses, so a dataset
-and an evaluation env made with the same knobs agree on features, fps and task string. Every episode
-is kept (failures included); the expert's success rate is reported so a broken expert fails loudly.
+and an evaluation env made with the same knobs agree on features, fps and task string. By default every
+episode is kept (failures included); ``--successes_only=true`` keeps the expert's successes only, trying the
+next env seed after each failure. The expert's success rate is reported so a broken expert fails loudly.
 
 Example::
 
     lerobot-vpwem-collect --env.type=reacher_memory --episodes=100 --root=data/reacher_memory
     lerobot-vpwem-collect --env.type=mikasa --env.task=RememberColor3-VLA-v0 --env.cue_steps=3 \
         --env.empty_steps=30 --episodes=100 --root=data/mikasa_gap30
+    lerobot-vpwem-collect --env.type=long_square --episodes=200 --successes_only=true --root=data/long_square
 """
 
 from __future__ import annotations
@@ -76,6 +78,21 @@ def flat_observation(obs: dict) -> dict:
     return flat
 
 
+def expert_episode(gym_env: gym.Env, cfg: EnvConfig, expert: NoisyExpert, seed: int, task: str) -> tuple[list[dict], bool]:
+    """One expert rollout from ``reset(seed=seed)``: its frames (dataset keys, the executed action) and
+    whether it succeeded. Frames are buffered so that a discarded episode never reaches the dataset."""
+    frames = []
+    obs, info = gym_env.reset(seed=seed)
+    done = False
+    while not done:
+        action = expert(gym_env)
+        frame = {cfg.features_map[key]: value for key, value in flat_observation(obs).items()}
+        frames.append({**frame, ACTION: action, "task": task})
+        obs, _, terminated, truncated, info = gym_env.step(action)
+        done = terminated or truncated
+    return frames, bool(info["is_success"])
+
+
 def collect_dataset(
     env: str | EnvConfig,
     root: str | Path,
@@ -85,15 +102,18 @@ def collect_dataset(
     repo_id: str | None = None,
     noise: float | None = None,
     video: bool = False,
+    successes_only: bool = False,
     progress: bool = True,
     **env_kwargs,
 ) -> tuple[Path, float]:
-    """Roll out the scripted expert for ``n_episodes`` (episode ``i`` uses seed ``seed + i``) and save them.
+    """Roll out the scripted expert and save ``n_episodes`` episodes; attempt ``i`` uses env seed ``seed + i``.
 
     ``env`` is an env type name with ``env_kwargs`` as fields of its ``EnvConfig`` (``obs_type``,
     ``cue_steps``, ``go_step``, ``episode_length``, ...), or that config itself. ``noise`` is the relative
-    action noise (default per env, see ``experts.DEFAULT_NOISE``); the executed action is stored. ``root`` must not exist yet.
-    Returns the dataset root and the expert's success rate.
+    action noise (default per env, see ``experts.DEFAULT_NOISE``); the executed action is stored. With
+    ``successes_only`` a failed attempt is discarded and the next seed tried, for at most ``2 * n_episodes``
+    attempts (an expert below 50 % is broken). ``root`` must not exist yet.
+    Returns the dataset root and the expert's success rate over all attempts.
     """
     cfg = make_env_config(env, **env_kwargs) if isinstance(env, str) else env
     env_name = cfg.type
@@ -102,6 +122,7 @@ def collect_dataset(
     if n_episodes < 1:
         raise ValueError("n_episodes must be >= 1")
     noise = DEFAULT_NOISE[env_name] if noise is None else noise
+    max_attempts = 2 * n_episodes if successes_only else n_episodes
     gym_env = gym.make(cfg.gym_id, disable_env_checker=True, **cfg.gym_kwargs)
     task = gym_env.unwrapped.task_description
     dataset = LeRobotDataset.create(
@@ -115,27 +136,33 @@ def collect_dataset(
     bars_were_on = not datasets.are_progress_bars_disabled()
     datasets.disable_progress_bars()
     try:
-        successes = 0
-        bar = tqdm(range(n_episodes), desc=f"collecting {env_name}", unit="ep", disable=not progress)
-        for i in bar:
-            expert = NoisyExpert(EXPERTS[env_name], noise, seed=seed + i)
-            obs, info = gym_env.reset(seed=seed + i)
-            done = False
-            while not done:
-                action = expert(gym_env)
-                frame = {cfg.features_map[key]: value for key, value in flat_observation(obs).items()}
-                dataset.add_frame({**frame, ACTION: action, "task": task})
-                obs, _, terminated, truncated, info = gym_env.step(action)
-                done = terminated or truncated
-            successes += bool(info["is_success"])
-            dataset.save_episode()
-            bar.set_postfix(success=f"{successes / (i + 1):.3f}")
+        attempts = successes = saved = 0
+        bar = tqdm(total=n_episodes, desc=f"collecting {env_name}", unit="ep", disable=not progress)
+        while saved < n_episodes:
+            if attempts == max_attempts:
+                raise RuntimeError(
+                    f"the {env_name} expert succeeded on {successes} of {attempts} attempts (env seeds {seed}.."
+                    f"{seed + attempts - 1}, noise {noise}), too few for {n_episodes} successful episodes; "
+                    "lower --noise or pass --successes_only=false to keep its failures"
+                )
+            expert = NoisyExpert(EXPERTS[env_name], noise, seed=seed + attempts)
+            frames, success = expert_episode(gym_env, cfg, expert, seed + attempts, task)
+            attempts += 1
+            successes += success
+            if success or not successes_only:
+                for frame in frames:
+                    dataset.add_frame(frame)
+                dataset.save_episode()
+                saved += 1
+                bar.update()
+            bar.set_postfix(success=f"{successes / attempts:.3f}")
+        bar.close()
         dataset.finalize()
     finally:
         if bars_were_on:
             datasets.enable_progress_bars()
-    gym_env.close()
-    return Path(dataset.root), successes / n_episodes
+        gym_env.close()
+    return Path(dataset.root), successes / attempts
 
 
 @dataclasses.dataclass
@@ -150,6 +177,7 @@ class CollectConfig:
     repo_id: str | None = None  # default: local/<env.type>
     noise: float | None = None  # relative action noise; default per env (experts.DEFAULT_NOISE)
     video: bool = False  # store images as video instead of PNG frames
+    successes_only: bool = False  # discard the expert's failed episodes (the next env seed is tried instead)
     min_success: float = 0.98  # exit non-zero below this expert success rate (a broken expert fails loudly)
     progress: bool = True
 
@@ -162,12 +190,17 @@ def main(argv: list[str] | None = None) -> int:
     if cfg.env.type not in EXPERTS:
         raise SystemExit(f"lerobot-vpwem-collect: --env.type={cfg.env.type} has no scripted expert; choose one of {ENV_NAMES}")
     start = time.perf_counter()
-    root, rate = collect_dataset(
-        cfg.env, cfg.root, cfg.episodes, cfg.seed, repo_id=cfg.repo_id, noise=cfg.noise, video=cfg.video,
-        progress=cfg.progress,
-    )
+    try:
+        root, rate = collect_dataset(
+            cfg.env, cfg.root, cfg.episodes, cfg.seed, repo_id=cfg.repo_id, noise=cfg.noise, video=cfg.video,
+            successes_only=cfg.successes_only, progress=cfg.progress,
+        )
+    except RuntimeError as error:  # too few successes for --successes_only: the message names the fix
+        print(f"error: {error}", file=sys.stderr)
+        return 1
     elapsed = time.perf_counter() - start
-    print(f"wrote {cfg.episodes} episodes to {root} in {elapsed:.1f} s; expert success {rate:.3f}")
+    kept = "its successes only" if cfg.successes_only else "failures included"
+    print(f"wrote {cfg.episodes} episodes ({kept}) to {root} in {elapsed:.1f} s; expert success {rate:.3f}")
     if rate < cfg.min_success:
         print(f"error: expert success {rate:.3f} < --min_success {cfg.min_success}", file=sys.stderr)
         return 1
