@@ -34,7 +34,9 @@ BUDGETS = {
         env={"episode_length": 30},
     ),
     # Sized for 2 CPU cores: one run (train + a 20-episode eval) takes ~10 min.
-    "quick": Budget(episodes=50, steps=1500, batch_size=32, seeds=(1, 2, 3), eval_episodes=20, successful_demos_only=True),
+    "quick": Budget(
+        episodes=50, steps=1500, batch_size=32, seeds=(1, 2, 3), eval_episodes=20, successful_demos_only=True
+    ),
 }
 # The MIKASA CPU configuration, replanning every 8 steps (motions here last tens of steps, and a 400-step
 # episode would otherwise cost 200 chunk samplings) with 10 DDIM steps at inference.

@@ -368,6 +368,7 @@ def report(results: dict, summary: list[dict], out: Path, title: str) -> str:
             f"{d['task']} {d['expert_success']:.2f}" + (" (its successes kept)" if d.get("successes_only") else "")
             for d in results["datasets"].values()
             if d["task"] in {row["task"] for row in summary} and d["episodes"] == budget["episodes"]
+            and d.get("successes_only", False) == budget.get("successful_demos_only", False)
         )
         + ".\n\n"
         + table(summary)

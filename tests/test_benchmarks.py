@@ -107,6 +107,23 @@ def test_a_resumed_run_trained_on_other_demos_is_reported_not_retrained(tmp_path
         assert f"trained on {other}, not lhsq_50_successes" in capsys.readouterr().out
 
 
+def test_a_successes_only_budget_collects_its_demos_with_successes_only(tmp_path, monkeypatch):
+    calls = []
+
+    def fake_collect(env_type, root, episodes, **kwargs):
+        calls.append(kwargs)
+        root.mkdir(parents=True)
+        return root, 0.9
+
+    monkeypatch.setattr(runner, "collect_dataset", fake_collect)
+    results = {"datasets": {}}
+    root = runner._dataset(long_square.TASKS["lhsq"], long_square.BUDGETS["quick"], tmp_path, results)
+    assert root.name == "lhsq_50_successes" and calls[0]["successes_only"] is True
+    assert results["datasets"][str(root)] == {
+        "task": "lhsq", "episodes": 50, "expert_success": 0.9, "successes_only": True
+    }
+
+
 def test_a_resumed_run_with_other_flags_is_reported_not_retrained(tmp_path, capsys):
     recorded = {"flags": ["--policy.dim_model=64", "--policy.frozen_encoder_path=/stage1"]}
     runner._warn_if_flags_changed(recorded, ["--policy.dim_model=64"], "DP-VPWEM seed 1", tmp_path)

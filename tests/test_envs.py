@@ -10,7 +10,7 @@ import torch
 from helpers import check_vector_env_rollout, rollout
 
 from lerobot_vpwem.envs import CueRecallEnv, ReacherMemoryEnv
-from lerobot_vpwem.envs.collect import collect_dataset, main
+from lerobot_vpwem.envs.collect import TooFewSuccesses, collect_dataset, main
 from lerobot_vpwem.envs.cue_recall import CueRecall, cue_recall_expert
 from lerobot_vpwem.envs.experts import DEFAULT_NOISE, NoisyExpert
 from lerobot_vpwem.envs.reacher_expert import (
@@ -323,6 +323,7 @@ def test_successes_only_keeps_the_experts_successful_episodes_and_tries_the_next
     assert ds.num_episodes == 2
     for episode, seed in enumerate([6, 9]):  # episode i is the i-th successful seed, frame for frame
         observations, _ = rollout(CueRecall(), NoisyExpert(cue_recall_expert, noise, seed=seed), seed)
+        assert ds.meta.episodes[episode]["length"] == len(observations) - 1
         start = ds.meta.episodes[episode]["dataset_from_index"]
         stored = np.stack([ds[start + t]["observation.state"].numpy() for t in range(len(observations) - 1)])
         np.testing.assert_allclose(stored, np.stack([o["agent_pos"] for o in observations[:-1]]), rtol=1e-6)
@@ -330,12 +331,17 @@ def test_successes_only_keeps_the_experts_successful_episodes_and_tries_the_next
 
 def test_successes_only_gives_up_after_twice_the_episodes_in_attempts_and_names_the_fix(tmp_path, capsys):
     # Env seeds 2-5 all fail at noise 3.0 (see the test above): 2 episodes get 4 attempts, none succeeds.
-    with pytest.raises(RuntimeError, match=r"succeeded on 0 of 4 attempts \(env seeds 2\.\.5, noise 3\.0\).*lower --noise"):
+    message = r"succeeded on 0 of 4 attempts \(env seeds 2\.\.5, noise 3\.0\).*--successes_only=false"
+    with pytest.raises(TooFewSuccesses, match=message):
         collect_dataset("cue_recall", tmp_path / "ds", 2, seed=2, noise=3.0, successes_only=True, progress=False)
-    flags = ["--env.type=cue_recall", "--episodes=2", "--seed=2", "--noise=3", "--successes_only=true",
-             f"--root={tmp_path / 'cli'}", "--progress=false"]
-    assert main(flags) == 1
+    assert not (tmp_path / "ds").exists()  # removed, so the suggested rerun can write there
+    flags = ["--env.type=cue_recall", "--episodes=2", "--noise=3", "--successes_only=true", "--progress=false"]
+    assert main([*flags, "--seed=2", f"--root={tmp_path / 'cli'}"]) == 1
     assert "--successes_only=false" in capsys.readouterr().err
+    # Seeds 6-9 give 2 successes in 4 attempts: a success rate of 0.5 is below --min_success (0.98), which
+    # does not apply here, since the dataset holds successes only.
+    assert main([*flags, "--seed=6", f"--root={tmp_path / 'ok'}"]) == 0
+    assert "wrote 2 episodes (its successes only)" in capsys.readouterr().out
 
 
 def test_collect_cli_takes_lerobot_eval_env_flags(tmp_path, capsys):

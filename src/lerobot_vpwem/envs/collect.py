@@ -16,6 +16,7 @@ Example::
 from __future__ import annotations
 
 import dataclasses
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -33,6 +34,10 @@ from tqdm import tqdm
 from lerobot_vpwem.envs.experts import DEFAULT_NOISE, EXPERTS, NoisyExpert
 
 ENV_NAMES = tuple(EXPERTS)
+
+
+class TooFewSuccesses(RuntimeError):
+    """``successes_only`` ran out of attempts before it had saved the episodes it was asked for."""
 
 
 def dataset_features(cfg: EnvConfig, env: gym.Env, video: bool) -> dict[str, dict]:
@@ -78,7 +83,9 @@ def flat_observation(obs: dict) -> dict:
     return flat
 
 
-def expert_episode(gym_env: gym.Env, cfg: EnvConfig, expert: NoisyExpert, seed: int, task: str) -> tuple[list[dict], bool]:
+def expert_episode(
+    gym_env: gym.Env, cfg: EnvConfig, expert: NoisyExpert, seed: int, task: str
+) -> tuple[list[dict], bool]:
     """One expert rollout from ``reset(seed=seed)``: its frames (dataset keys, the executed action) and
     whether it succeeded. Frames are buffered so that a discarded episode never reaches the dataset."""
     frames = []
@@ -112,7 +119,8 @@ def collect_dataset(
     ``cue_steps``, ``go_step``, ``episode_length``, ...), or that config itself. ``noise`` is the relative
     action noise (default per env, see ``experts.DEFAULT_NOISE``); the executed action is stored. With
     ``successes_only`` a failed attempt is discarded and the next seed tried, for at most ``2 * n_episodes``
-    attempts (an expert below 50 % is broken). ``root`` must not exist yet.
+    attempts (an expert below 50 % is broken): past that, ``TooFewSuccesses`` is raised and ``root`` removed.
+    ``root`` must not exist yet.
     Returns the dataset root and the expert's success rate over all attempts.
     """
     cfg = make_env_config(env, **env_kwargs) if isinstance(env, str) else env
@@ -137,26 +145,26 @@ def collect_dataset(
     datasets.disable_progress_bars()
     try:
         attempts = successes = saved = 0
-        bar = tqdm(total=n_episodes, desc=f"collecting {env_name}", unit="ep", disable=not progress)
-        while saved < n_episodes:
-            if attempts == max_attempts:
-                raise RuntimeError(
-                    f"the {env_name} expert succeeded on {successes} of {attempts} attempts (env seeds {seed}.."
-                    f"{seed + attempts - 1}, noise {noise}), too few for {n_episodes} successful episodes; "
-                    "lower --noise or pass --successes_only=false to keep its failures"
-                )
-            expert = NoisyExpert(EXPERTS[env_name], noise, seed=seed + attempts)
-            frames, success = expert_episode(gym_env, cfg, expert, seed + attempts, task)
-            attempts += 1
-            successes += success
-            if success or not successes_only:
-                for frame in frames:
-                    dataset.add_frame(frame)
-                dataset.save_episode()
-                saved += 1
-                bar.update()
-            bar.set_postfix(success=f"{successes / attempts:.3f}")
-        bar.close()
+        with tqdm(total=n_episodes, desc=f"collecting {env_name}", unit="ep", disable=not progress) as bar:
+            while saved < n_episodes:
+                if attempts == max_attempts:
+                    shutil.rmtree(dataset.root)  # a partial, unfinalised dataset: nothing to resume from
+                    raise TooFewSuccesses(
+                        f"the {env_name} expert succeeded on {successes} of {attempts} attempts (env seeds {seed}.."
+                        f"{seed + attempts - 1}, noise {noise}), too few for {n_episodes} successful episodes; "
+                        "lower the noise (--noise) or keep its failures (--successes_only=false)"
+                    )
+                expert = NoisyExpert(EXPERTS[env_name], noise, seed=seed + attempts)
+                frames, success = expert_episode(gym_env, cfg, expert, seed + attempts, task)
+                attempts += 1
+                successes += success
+                if success or not successes_only:
+                    for frame in frames:
+                        dataset.add_frame(frame)
+                    dataset.save_episode()
+                    saved += 1
+                    bar.update()
+                bar.set_postfix(success=f"{successes / attempts:.3f}")
         dataset.finalize()
     finally:
         if bars_were_on:
@@ -173,12 +181,14 @@ class CollectConfig:
     env: EnvConfig
     episodes: int
     root: Path  # dataset directory; must not exist yet
-    seed: int = 0  # episode i uses seed `seed + i`
+    seed: int = 0  # attempt i uses env seed `seed + i`
     repo_id: str | None = None  # default: local/<env.type>
     noise: float | None = None  # relative action noise; default per env (experts.DEFAULT_NOISE)
     video: bool = False  # store images as video instead of PNG frames
     successes_only: bool = False  # discard the expert's failed episodes (the next env seed is tried instead)
-    min_success: float = 0.98  # exit non-zero below this expert success rate (a broken expert fails loudly)
+    # Exit non-zero below this expert success rate (a broken expert fails loudly). Not checked with
+    # successes_only, whose dataset holds successes only (an expert below 0.5 fails there instead).
+    min_success: float = 0.98
     progress: bool = True
 
 
@@ -195,13 +205,13 @@ def main(argv: list[str] | None = None) -> int:
             cfg.env, cfg.root, cfg.episodes, cfg.seed, repo_id=cfg.repo_id, noise=cfg.noise, video=cfg.video,
             successes_only=cfg.successes_only, progress=cfg.progress,
         )
-    except RuntimeError as error:  # too few successes for --successes_only: the message names the fix
+    except TooFewSuccesses as error:  # the message names the fix
         print(f"error: {error}", file=sys.stderr)
         return 1
     elapsed = time.perf_counter() - start
     kept = "its successes only" if cfg.successes_only else "failures included"
     print(f"wrote {cfg.episodes} episodes ({kept}) to {root} in {elapsed:.1f} s; expert success {rate:.3f}")
-    if rate < cfg.min_success:
+    if rate < cfg.min_success and not cfg.successes_only:
         print(f"error: expert success {rate:.3f} < --min_success {cfg.min_success}", file=sys.stderr)
         return 1
     return 0
