@@ -3,19 +3,23 @@ evaluated by lerobot-eval, then a table (mean ± std over seeds), a JSON file an
 
 A benchmark module declares its ``Task``s and ``Variant``s and calls :func:`main`. Results are written
 incrementally (``results.json`` after every run), and a rerun with the same ``--out`` skips the runs whose
-results are already there, so a long benchmark can be resumed.
+results are already there, so a long benchmark can be resumed. Runners may share one ``--out`` side by side
+(e.g. two with ``OMP_NUM_THREADS=1`` and different ``--seeds``, which on small models gets nearly twice the
+throughput of one with two threads): see :class:`ResultsFile`.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import fcntl
 import json
 import re
 import shutil
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -142,9 +146,7 @@ def run(
     budget: Budget = args.budget_spec
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    results_path = out / "results.json"
-    results = json.loads(results_path.read_text()) if results_path.exists() else {"runs": [], "datasets": {}}
-    done = {(r["task"], r["variant"], r["seed"], r["steps"]): r for r in results["runs"]}
+    results_file = ResultsFile(out)
     selected = [replace(tasks[name], env={**tasks[name].env, **budget.env}) for name in args.tasks.split(",")]
     wanted = set(args.variants.split(",")) if args.variants else None
     known = {variant.name for task in selected for variant in variants[task.name]}
@@ -162,13 +164,13 @@ def run(
     for task, variant, seed in tqdm(plan, desc=title, unit="run"):
         label = f"{variant.name} seed {seed}"
         flags = [*variant.all_flags(base_flags, task), *budget.flags]
-        recorded = done.get((task.name, variant.name, seed, budget.steps))
+        recorded = results_file.find_run((task.name, variant.name, seed, budget.steps))  # also another runner's
         if recorded is not None:
             _warn_if_flags_changed(recorded, flags, label, out)
             _warn_if_dataset_changed(recorded, _dataset_root(task, budget, out), label, out)
             continue
-        dataset = _dataset(task, budget, out, results)
-        results_path.write_text(json.dumps(results, indent=2))
+        with results_file.update() as results:  # a side-by-side runner waits instead of collecting the same data
+            dataset = _dataset(task, budget, out, results)
         run_dir = out / task.name / f"{variant.slug}_seed{seed}_steps{budget.steps}"  # --steps runs do not clash
         train_s = 0.0
         if variant.stage1_flags is not None:
@@ -189,7 +191,7 @@ def run(
             label=f"eval {label}",
         )
         extra = after_eval(checkpoint, task) if after_eval is not None else {}
-        results["runs"].append(
+        results_file.add_run(
             {
                 "task": task.name,
                 "variant": variant.name,
@@ -209,19 +211,57 @@ def run(
                 **extra,
             }
         )
-        results_path.write_text(json.dumps(results, indent=2))
         if not args.keep_checkpoints:
             for stage in ("stage1", "train"):  # keep logs, not weights
                 shutil.rmtree(run_dir / stage / "checkpoints", ignore_errors=True)
-    results["setup"] = {
-        "command": "python " + " ".join(sys.argv),
-        "budget": asdict(budget),
-        "machine": machine(),
-        "eval_env_seeds": f"{EVAL_SEED}..{EVAL_SEED + budget.eval_episodes - 1}",
-        "wall_s_last_invocation": round(time.time() - start, 1),
-    }
-    results_path.write_text(json.dumps(results, indent=2))
+    with results_file.update() as results:
+        results["setup"] = {
+            "command": "python " + " ".join(sys.argv),
+            "budget": asdict(budget),
+            "machine": machine(),
+            "eval_env_seeds": f"{EVAL_SEED}..{EVAL_SEED + budget.eval_episodes - 1}",
+            "wall_s_last_invocation": round(time.time() - start, 1),
+        }
     return results
+
+
+def run_key(run: dict) -> tuple[str, str, int, int]:
+    """What identifies a finished run in results.json (a rerun skips it): task, variant, seed, steps."""
+    return run["task"], run["variant"], run["seed"], run["steps"]
+
+
+class ResultsFile:
+    """``<out>/results.json`` (``{"runs": [...], "datasets": {...}, "setup": {...}}``), shared safely by
+    runners working side by side on one ``--out``: every change re-reads the file under an exclusive lock
+    (``<out>/.results.lock``) and is made to what is on disk, so no runner overwrites another's runs."""
+
+    def __init__(self, out: Path):
+        self.path = out / "results.json"
+        self.lock_path = out / ".results.lock"
+
+    def read(self) -> dict:
+        return json.loads(self.path.read_text()) if self.path.exists() else {"runs": [], "datasets": {}}
+
+    @contextmanager
+    def update(self) -> Iterator[dict]:
+        """The file's current content, to change in place; written back on exit, the lock held throughout."""
+        with open(self.lock_path, "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+            results = self.read()
+            yield results
+            self.path.write_text(json.dumps(results, indent=2))
+
+    def find_run(self, key: tuple[str, str, int, int]) -> dict | None:
+        return next((r for r in self.read()["runs"] if run_key(r) == key), None)
+
+    def add_run(self, run: dict) -> None:
+        """Record a finished run, unless a side-by-side runner recorded the same one meanwhile (the first
+        stays, so no seed counts twice in a summary)."""
+        with self.update() as results:
+            if any(run_key(r) == run_key(run) for r in results["runs"]):
+                print(f"[runner] {self.path} already holds {run_key(run)} from another runner; keeping that one.")
+            else:
+                results["runs"].append(run)
 
 
 def _warn_if_flags_changed(recorded: dict, flags: list[str], label: str, out: Path) -> None:

@@ -124,6 +124,26 @@ def test_a_successes_only_budget_collects_its_demos_with_successes_only(tmp_path
     }
 
 
+def test_runners_sharing_an_out_keep_each_others_runs_and_no_seed_twice(tmp_path, capsys):
+    import fcntl
+
+    first, second = runner.ResultsFile(tmp_path), runner.ResultsFile(tmp_path)  # two runners, one --out
+    run = {"task": "t", "variant": "DP", "steps": 10}
+    first.add_run({**run, "seed": 1, "success": 0.5})
+    second.add_run({**run, "seed": 2, "success": 0.7})  # made to what is on disk: seed 1 stays
+    with first.update() as results:
+        results["datasets"]["data/t_60"] = {"task": "t"}
+    second.add_run({**run, "seed": 1, "success": 0.9})  # the same run finished by both: the first one stays
+    assert "already holds ('t', 'DP', 1, 10)" in capsys.readouterr().out
+    on_disk = json.loads((tmp_path / "results.json").read_text())
+    assert [(r["seed"], r["success"]) for r in on_disk["runs"]] == [(1, 0.5), (2, 0.7)]
+    assert on_disk["datasets"] == {"data/t_60": {"task": "t"}}
+    assert second.find_run(("t", "DP", 2, 10))["success"] == 0.7 and first.find_run(("t", "DP", 3, 10)) is None
+    with first.update(), open(tmp_path / ".results.lock") as other:  # the lock is held while a change is made
+        with pytest.raises(BlockingIOError):
+            fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+
+
 def test_a_resumed_run_with_other_flags_is_reported_not_retrained(tmp_path, capsys):
     recorded = {"flags": ["--policy.dim_model=64", "--policy.frozen_encoder_path=/stage1"]}
     runner._warn_if_flags_changed(recorded, ["--policy.dim_model=64"], "DP-VPWEM seed 1", tmp_path)
