@@ -11,7 +11,9 @@ tokens the denoiser reads) tells the targets apart:
 
 ``--hold-still`` executes the expert's action (hold at 0) before the go step instead of the policy's, which
 removes that jitter: if the memory then separates the targets but the policy still fails, the denoiser is
-not reading the memory. Success per target is reported at the end.
+not reading the memory. Success per target is reported at the end, and how many episodes the policy's own
+pointer left 0 by the success radius before the go step (an early guess that its later steps may keep, since
+the pointer is observed) with their success.
 
     python benchmarks/memory_probe.py --policy-path outputs/train/checkpoints/last/pretrained_model
 
@@ -75,6 +77,7 @@ def probe(
     torch.manual_seed(seed)
     policy.reset()
     config, rows = policy.config, []
+    moved = np.zeros(len(envs), dtype=bool)  # (E,) pointer left 0 by >= the success radius before the go step
     for t in range(probe_env.episode_length):
         stacked = {key: np.stack([obs[key] for obs in observations]) for key in observations[0]}
         batch = preprocessor({**preprocess_observation(stacked), "task": [""] * len(envs)})
@@ -86,18 +89,40 @@ def probe(
             rows.append({"step": t, "frames_pushed": pushed, "accuracy": accuracy, "cue_shift": shift})
         if hold_still and t < probe_env.go_step:
             actions = np.stack([cue_recall_expert(env) for env in envs])
+        if t < probe_env.go_step:
+            moved |= np.linalg.norm(np.clip(actions, -1.0, 1.0), axis=1) >= probe_env.success_threshold
         observations = [env.step(action)[0] for env, action in zip(envs, actions)]
     finals = np.array([env.pointer for env in envs])  # (E, pointer_dims)
     success = np.linalg.norm(finals - probe_env.targets[labels.numpy()], axis=1) < probe_env.success_threshold
     per_target = [float(success[labels.numpy() == k].mean()) for k in range(probe_env.n_choices)]
-    return {"rows": rows, "success_per_target": per_target, "chance": 1 / probe_env.n_choices}
+    return {
+        "rows": rows,
+        "success_per_target": per_target,
+        "chance": 1 / probe_env.n_choices,
+        "success": success.tolist(),  # per episode
+        "moved_before_go": moved.tolist(),  # per episode
+    }
+
+
+def early_moves(result: dict) -> dict:
+    """The episodes whose pointer left 0 before the go step: their fraction and their success rate (None if none)."""
+    moved, success = np.array(result["moved_before_go"]), np.array(result["success"])
+    return {
+        "moved_before_go": round(float(moved.mean()), 3),
+        "success_when_moved": round(float(success[moved].mean()), 3) if moved.any() else None,
+    }
 
 
 def table(result: dict) -> str:
     lines = ["| step | frames pushed | target accuracy | cue shift |", "|---|---|---|---|"]
     lines += [f"| {r['step']} | {r['frames_pushed']} | {r['accuracy']:.2f} | {r['cue_shift']:.3f} |" for r in result["rows"]]
     rates = ", ".join(f"{rate:.2f}" for rate in result["success_per_target"])
-    return "\n".join(lines) + f"\n\nsuccess per target: {rates} (chance accuracy {result['chance']:.2f})"
+    moves = early_moves(result)
+    moved_line = (
+        f"pointer left 0 before the go step in {moves['moved_before_go']:.2f} of the episodes"
+        + (f" (success there {moves['success_when_moved']:.2f})" if moves["success_when_moved"] is not None else "")
+    )
+    return "\n".join(lines) + f"\n\nsuccess per target: {rates} (chance accuracy {result['chance']:.2f}); {moved_line}"
 
 
 def main(argv: list[str] | None = None) -> int:

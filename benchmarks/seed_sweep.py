@@ -30,7 +30,7 @@ from dataclasses import replace
 import runner
 from lerobot.configs.policies import PreTrainedConfig
 from baselines_cue_recall import TASK
-from memory_probe import load_memory_policy, probe
+from memory_probe import early_moves, load_memory_policy, probe
 from runner import Budget, Task, Variant
 
 from lerobot_cli import EVAL_SEED, mean_std
@@ -145,7 +145,9 @@ def probe_memory(checkpoint: Path, task: Task) -> dict:
 
     ``cue_shift_by_step`` tells a cue that was never written (~0 throughout) from one written and then washed out
     (large early, ~0 before the go step); ``hold_still_success`` (the expert acts until the go step, the policy
-    after it) separates reading the memory from the policy's own drift over the delay.
+    after it) separates reading the memory from the policy's own drift over the delay; ``moved_before_go`` (the
+    fraction of the policy's own episodes whose pointer left 0 before the go step) and ``success_when_moved``
+    tell whether that drift is an early guess.
     """
     if not PreTrainedConfig.from_pretrained(checkpoint).use_episodic_memory:
         return {}  # a memory-off row: nothing to probe
@@ -159,6 +161,7 @@ def probe_memory(checkpoint: Path, task: Task) -> dict:
         "cue_shift": round(last["cue_shift"], 4),
         "cue_shift_by_step": {str(r["step"]): round(r["cue_shift"], 4) for r in own["rows"] if r["step"] < go_step},
         "hold_still_success": round(sum(held["success_per_target"]) / len(held["success_per_target"]), 3),
+        **early_moves(own),
     }
 
 
@@ -210,18 +213,23 @@ def hypothesis_table(runs: list[dict]) -> str:
 
 def per_run_table(runs: list[dict]) -> str:
     """Every run's success, probe accuracy and cue shift before the go step, and (runs probed since they were
-    recorded) its success with the pointer held still over the delay and its cue shift over the delay."""
+    recorded) its success with the pointer held still over the delay, the fraction of its own probe episodes
+    whose pointer left 0 before the go step (their success in brackets) and its cue shift over the delay."""
     lines = [
         "| task | hypothesis | steps | seed | success | probe accuracy | cue shift | hold-still success | "
-        f"cue shift every {PROBE_EVERY} steps |",
-        "|---|---|---|---|---|---|---|---|---|",
+        f"moved before go (success) | cue shift every {PROBE_EVERY} steps |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in sorted(runs, key=lambda r: (r["task"], r["variant"], r["steps"], r["seed"])):
         over_delay = ", ".join(f"{v:.3f}" for v in r["cue_shift_by_step"].values()) if "cue_shift_by_step" in r else "-"
+        moved = "-"
+        if "moved_before_go" in r:
+            when_moved = r["success_when_moved"]
+            moved = f"{r['moved_before_go']:.2f} ({'-' if when_moved is None else f'{when_moved:.2f}'})"
         lines.append(
             f"| {r['task']} | {r['variant']} | {r['steps']} | {r['seed']} | {r['success']:.2f} | "
             f"{r.get('probe_accuracy', '-')} | {r.get('cue_shift', '-')} | {r.get('hold_still_success', '-')} | "
-            f"{over_delay} |"
+            f"{moved} | {over_delay} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -303,7 +303,17 @@ def test_memory_probe_runs_on_a_saved_checkpoint(tmp_path):
     assert result["rows"][0]["cue_shift"] == 0.0  # nothing pushed yet: the memory is the same learned constant
     assert result["rows"][1]["cue_shift"] > 0.0  # the pushed cue frame moves even an untrained memory
     assert len(result["success_per_target"]) == 3 and result["setup"]["hold_still"] is True
-    assert "| 9 | 3 |" in (tmp_path / "probe" / "probe.md").read_text()
+    assert result["moved_before_go"] == [False] * 6 and len(result["success"]) == 6  # the expert held the pointer
+    report = (tmp_path / "probe" / "probe.md").read_text()
+    assert "| 9 | 3 |" in report
+    assert report.rstrip().endswith("pointer left 0 before the go step in 0.00 of the episodes")
+
+
+def test_early_moves_counts_the_episodes_that_left_0_before_the_go_step_and_their_success():
+    result = {"moved_before_go": [True, True, False, False, True], "success": [True, False, True, True, False]}
+    assert memory_probe.early_moves(result) == {"moved_before_go": 0.6, "success_when_moved": 0.333}
+    result = {"moved_before_go": [False, False], "success": [True, False]}
+    assert memory_probe.early_moves(result) == {"moved_before_go": 0.0, "success_when_moved": None}
 
 
 def test_memory_probe_refuses_a_policy_without_episodic_memory(tmp_path):
@@ -484,3 +494,13 @@ def test_mikasa_outcomes_rolls_a_saved_checkpoint_and_overrides_its_replanning(t
         checkpoints.load_policy(tmp_path / "model", n_action_steps=1000)
     with pytest.raises(SystemExit, match="camera task"):
         mikasa_outcomes.main(["--policy-path", str(tmp_path / "model"), "--task", "rgb"])
+
+
+def test_the_per_run_sweep_table_shows_early_moves_where_they_were_probed():
+    run = {"task": "t", "variant": "v", "steps": 10, "success": 0.8}
+    old = {**run, "seed": 1}  # recorded before the probe counted early moves
+    new = {**run, "seed": 2, "hold_still_success": 0.9, "moved_before_go": 0.25, "success_when_moved": 0.5}
+    never = {**run, "seed": 3, "moved_before_go": 0.0, "success_when_moved": None}
+    rows = seed_sweep.per_run_table([new, never, old]).splitlines()[2:]
+    assert [row.split(" | ")[3] for row in rows] == ["1", "2", "3"]
+    assert [row.split(" | ")[8] for row in rows] == ["-", "0.25 (0.50)", "0.00 (-)"]
