@@ -11,9 +11,9 @@ tokens the denoiser reads) tells the targets apart:
 
 ``--hold-still`` executes the expert's action (hold at 0) before the go step instead of the policy's, which
 removes that jitter: if the memory then separates the targets but the policy still fails, the denoiser is
-not reading the memory. Success per target is reported at the end, and how many episodes the policy's own
-pointer left 0 by the success radius before the go step (an early guess that its later steps may keep, since
-the pointer is observed) with their success.
+not reading the memory. Success per target is reported at the end and, without ``--hold-still``, the fraction
+of episodes whose pointer the policy moved off 0 by the success radius before the go step (an early guess that
+its later steps may keep, since the pointer is observed), with their success.
 
     python benchmarks/memory_probe.py --policy-path outputs/train/checkpoints/last/pretrained_model
 
@@ -100,7 +100,7 @@ def probe(
         "success_per_target": per_target,
         "chance": 1 / probe_env.n_choices,
         "success": success.tolist(),  # per episode
-        "moved_before_go": moved.tolist(),  # per episode
+        "moved_before_go": None if hold_still else moved.tolist(),  # per episode; the expert's hold never moves
     }
 
 
@@ -117,12 +117,12 @@ def table(result: dict) -> str:
     lines = ["| step | frames pushed | target accuracy | cue shift |", "|---|---|---|---|"]
     lines += [f"| {r['step']} | {r['frames_pushed']} | {r['accuracy']:.2f} | {r['cue_shift']:.3f} |" for r in result["rows"]]
     rates = ", ".join(f"{rate:.2f}" for rate in result["success_per_target"])
+    text = "\n".join(lines) + f"\n\nsuccess per target: {rates} (chance accuracy {result['chance']:.2f})"
+    if result["moved_before_go"] is None:  # --hold-still: the expert held the pointer
+        return text
     moves = early_moves(result)
-    moved_line = (
-        f"pointer left 0 before the go step in {moves['moved_before_go']:.2f} of the episodes"
-        + (f" (success there {moves['success_when_moved']:.2f})" if moves["success_when_moved"] is not None else "")
-    )
-    return "\n".join(lines) + f"\n\nsuccess per target: {rates} (chance accuracy {result['chance']:.2f}); {moved_line}"
+    text += f"; pointer left 0 before the go step in {moves['moved_before_go']:.2f} of the episodes"
+    return text + (f" (success there {moves['success_when_moved']:.2f})" if moves["success_when_moved"] is not None else "")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -14,6 +14,7 @@ import argparse
 import dataclasses
 import fcntl
 import json
+import os
 import re
 import shutil
 import sys
@@ -233,7 +234,9 @@ def run_key(run: dict) -> tuple[str, str, int, int]:
 class ResultsFile:
     """``<out>/results.json`` (``{"runs": [...], "datasets": {...}, "setup": {...}}``), shared safely by
     runners working side by side on one ``--out``: every change re-reads the file under an exclusive lock
-    (``<out>/.results.lock``) and is made to what is on disk, so no runner overwrites another's runs."""
+    (``<out>/.results.lock``) and is made to what is on disk, so no runner overwrites another's runs. The
+    runners must train different runs (other ``--seeds`` or variants): a run in progress is not claimed, and
+    two runners on the same run would share its run directory."""
 
     def __init__(self, out: Path):
         self.path = out / "results.json"
@@ -249,14 +252,17 @@ class ResultsFile:
             fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
             results = self.read()
             yield results
-            self.path.write_text(json.dumps(results, indent=2))
+            # Written whole, then renamed: a reader never sees a half-written file, nor does an interrupt leave one.
+            partial = self.path.with_name(self.path.name + ".partial")
+            partial.write_text(json.dumps(results, indent=2))
+            os.replace(partial, self.path)
 
     def find_run(self, key: tuple[str, str, int, int]) -> dict | None:
         return next((r for r in self.read()["runs"] if run_key(r) == key), None)
 
     def add_run(self, run: dict) -> None:
-        """Record a finished run, unless a side-by-side runner recorded the same one meanwhile (the first
-        stays, so no seed counts twice in a summary)."""
+        """Record a finished run, unless the file already holds it (a guard: a seed never counts twice in a
+        summary; two runners given the same run would also have shared its run directory)."""
         with self.update() as results:
             if any(run_key(r) == run_key(run) for r in results["runs"]):
                 print(f"[runner] {self.path} already holds {run_key(run)} from another runner; keeping that one.")

@@ -6,8 +6,9 @@ runner (``lerobot-vpwem-train`` by default: same losses as ``lerobot-train``, se
 evaluates each with ``lerobot-eval`` on env seeds 10000+, and probes each final checkpoint with
 ``memory_probe.probe`` before it is deleted: the target accuracy from the episodic memory and the cue shift
 (how far the cue moves the memory, relative to its norm) at the step before the go step, the cue shift every
-``PROBE_EVERY`` steps of the delay, and the success when the expert holds the pointer still until the go step
-(two probe rollouts per run). A run that failed to use its memory shows chance success and a cue shift near 0
+``PROBE_EVERY`` steps of the delay, the fraction of the policy's own probe episodes that move the pointer off 0
+before the go step (with their success), and the success when the expert holds the pointer still until the go
+step (two probe rollouts per run). A run that failed to use its memory shows chance success and a cue shift near 0
 (see ``docs/memory_sweep.md``).
 
     python benchmarks/seed_sweep.py                                  # every hypothesis, both delays, seeds 1-10

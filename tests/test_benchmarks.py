@@ -142,6 +142,11 @@ def test_runners_sharing_an_out_keep_each_others_runs_and_no_seed_twice(tmp_path
     with first.update(), open(tmp_path / ".results.lock") as other:  # the lock is held while a change is made
         with pytest.raises(BlockingIOError):
             fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    with pytest.raises(KeyboardInterrupt), first.update() as results:  # interrupted mid-change: nothing written
+        results["runs"].clear()
+        raise KeyboardInterrupt
+    assert len(json.loads((tmp_path / "results.json").read_text())["runs"]) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".results.lock", "results.json"]  # no partial file left
 
 
 def test_a_resumed_run_with_other_flags_is_reported_not_retrained(tmp_path, capsys):
@@ -303,10 +308,15 @@ def test_memory_probe_runs_on_a_saved_checkpoint(tmp_path):
     assert result["rows"][0]["cue_shift"] == 0.0  # nothing pushed yet: the memory is the same learned constant
     assert result["rows"][1]["cue_shift"] > 0.0  # the pushed cue frame moves even an untrained memory
     assert len(result["success_per_target"]) == 3 and result["setup"]["hold_still"] is True
-    assert result["moved_before_go"] == [False] * 6 and len(result["success"]) == 6  # the expert held the pointer
+    assert result["moved_before_go"] is None and len(result["success"]) == 6  # the expert held the pointer
     report = (tmp_path / "probe" / "probe.md").read_text()
-    assert "| 9 | 3 |" in report
-    assert report.rstrip().endswith("pointer left 0 before the go step in 0.00 of the episodes")
+    assert "| 9 | 3 |" in report and "pointer left 0" not in report
+    # The untrained policy's own actions (noise through the denoiser) leave 0 within the 8 delay steps.
+    assert memory_probe.main([arg for arg in args if arg != "--hold-still"]) == 0
+    result = json.loads((tmp_path / "probe" / "probe.json").read_text())
+    assert result["moved_before_go"] == [True] * 6
+    assert "pointer left 0 before the go step in 1.00 of the episodes (success there" in (
+        tmp_path / "probe" / "probe.md").read_text()
 
 
 def test_early_moves_counts_the_episodes_that_left_0_before_the_go_step_and_their_success():
