@@ -63,31 +63,42 @@ def lerobot_train(
     log_freq: int = 100,
     device: str = "cpu",
     label: str | None = None,
+    reuse_finished: bool = False,
 ) -> tuple[Path, float]:
     """Train one policy on a local dataset with ``entry_point`` (``lerobot-train`` or ``lerobot-vpwem-train``,
-    which takes the same flags). Returns (final pretrained_model dir, seconds); the log is ``out``.log."""
+    which takes the same flags). Returns (final pretrained_model dir, seconds); the log is ``out``.log.
+
+    A finished training leaves ``out``.done.json with its command and seconds. With ``reuse_finished``, a call
+    with the same command whose checkpoint is still there returns that checkpoint and its recorded seconds
+    instead of training again (a benchmark stopped during evaluation resumes at the evaluation)."""
+    checkpoint = out / "checkpoints" / "last" / "pretrained_model"
+    done = out.with_suffix(".done.json")
+    command = [
+        str(BIN / entry_point),
+        f"--policy.type={policy_type}",
+        f"--dataset.repo_id=local/{dataset.name}",
+        f"--dataset.root={dataset}",
+        f"--output_dir={out}",
+        f"--steps={steps}",
+        f"--batch_size={batch_size}",
+        f"--save_freq={steps}",
+        f"--log_freq={log_freq}",
+        "--num_workers=1",  # one loader beside the trainer: more only fight it for 2 cores
+        f"--seed={seed}",
+        f"--policy.device={device}",
+        "--policy.push_to_hub=false",
+        *policy_flags,
+    ]
+    if reuse_finished and done.exists() and checkpoint.is_dir():
+        finished = json.loads(done.read_text())
+        if finished["command"] == command:
+            print(f"[train] reusing the finished training in {out} ({finished['seconds']:.0f} s when it ran)")
+            return checkpoint, finished["seconds"]
+    done.unlink(missing_ok=True)
     shutil.rmtree(out, ignore_errors=True)
-    seconds = run_logged(
-        [
-            str(BIN / entry_point),
-            f"--policy.type={policy_type}",
-            f"--dataset.repo_id=local/{dataset.name}",
-            f"--dataset.root={dataset}",
-            f"--output_dir={out}",
-            f"--steps={steps}",
-            f"--batch_size={batch_size}",
-            f"--save_freq={steps}",
-            f"--log_freq={log_freq}",
-            "--num_workers=1",  # one loader beside the trainer: more only fight it for 2 cores
-            f"--seed={seed}",
-            f"--policy.device={device}",
-            "--policy.push_to_hub=false",
-            *policy_flags,
-        ],
-        out.with_suffix(".log"),
-        label,
-    )
-    return out / "checkpoints" / "last" / "pretrained_model", seconds
+    seconds = run_logged(command, out.with_suffix(".log"), label)
+    done.write_text(json.dumps({"command": command, "seconds": seconds}, indent=1))
+    return checkpoint, seconds
 
 
 def lerobot_eval(

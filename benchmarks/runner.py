@@ -3,7 +3,8 @@ evaluated by lerobot-eval, then a table (mean ± std over seeds), a JSON file an
 
 A benchmark module declares its ``Task``s and ``Variant``s and calls :func:`main`. Results are written
 incrementally (``results.json`` after every run), and a rerun with the same ``--out`` skips the runs whose
-results are already there, so a long benchmark can be resumed. Runners may share one ``--out`` side by side
+results are already there, so a long benchmark can be resumed (a run stopped during its evaluation resumes at the
+evaluation: its finished training is reused, see :func:`lerobot_cli.lerobot_train`). Runners may share one ``--out`` side by side
 (e.g. two with ``OMP_NUM_THREADS=1`` and different ``--seeds``, which on small models gets nearly twice the
 throughput of one with two threads): see :class:`ResultsFile`.
 """
@@ -179,12 +180,12 @@ def run(
             stage1, train_s = lerobot_train(
                 dataset, run_dir / "stage1", budget.steps, budget.batch_size, seed, stage1_flags,
                 policy_type=variant.policy_type, entry_point=args.trainer, device=args.device,
-                label=f"train stage 1 {label}",
+                label=f"train stage 1 {label}", reuse_finished=True,
             )
             flags.append(f"--policy.frozen_encoder_path={stage1}")
         checkpoint, seconds = lerobot_train(
             dataset, run_dir / "train", budget.steps, budget.batch_size, seed, flags, policy_type=variant.policy_type,
-            entry_point=args.trainer, device=args.device, label=f"train {label}",
+            entry_point=args.trainer, device=args.device, label=f"train {label}", reuse_finished=True,
         )
         train_s += seconds
         evaluation = lerobot_eval(

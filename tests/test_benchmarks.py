@@ -2,6 +2,7 @@
 ``smoke`` budget (real collection, lerobot-train and lerobot-eval; the numbers are meaningless)."""
 
 import json
+import shutil
 import subprocess
 import sys
 from dataclasses import replace
@@ -21,6 +22,7 @@ import baselines  # noqa: E402
 import baselines_cue_recall  # noqa: E402
 import checkpoints  # noqa: E402
 import compressor_copy  # noqa: E402
+import lerobot_cli  # noqa: E402
 import long_square  # noqa: E402
 import memory_probe  # noqa: E402
 import mikasa_memory  # noqa: E402
@@ -93,6 +95,30 @@ def test_every_seed_sweep_hypothesis_parses_into_a_valid_policy_config_on_each_t
     for task in seed_sweep.TASKS.values():
         config = _parse_policy_flags(variant.all_flags(seed_sweep.BENCHMARK.base_flags, task), variant.policy_type)
         assert config.max_history_frames == task.env["episode_length"]  # the task's flags reached it
+
+
+def test_a_finished_training_is_reused_only_for_the_same_command_with_its_checkpoint(tmp_path, monkeypatch):
+    trained = []
+
+    def fake_run_logged(command, log, label=None, cwd=None):
+        assert not (tmp_path / "train").exists()  # a training starts from an empty output dir
+        (tmp_path / "train" / "checkpoints" / "last" / "pretrained_model").mkdir(parents=True)
+        trained.append(command)
+        return 12.5 * len(trained)
+
+    monkeypatch.setattr(lerobot_cli, "run_logged", fake_run_logged)
+
+    def train(flags, reuse=True):
+        return lerobot_cli.lerobot_train(tmp_path / "data", tmp_path / "train", 10, 4, 1, flags, reuse_finished=reuse)
+
+    checkpoint, seconds = train(["--policy.n_obs_steps=2"])
+    assert checkpoint == tmp_path / "train" / "checkpoints" / "last" / "pretrained_model" and seconds == 12.5
+    assert train(["--policy.n_obs_steps=2"]) == (checkpoint, 12.5) and len(trained) == 1  # reused, its seconds
+    assert train(["--policy.n_obs_steps=3"])[1] == 25.0  # another command trains again...
+    assert train(["--policy.n_obs_steps=2"])[1] == 37.5  # ...and replaces the record of the first
+    shutil.rmtree(checkpoint)  # e.g. a benchmark without --keep-checkpoints after its evaluation
+    assert train(["--policy.n_obs_steps=2"])[1] == 50.0
+    assert train(["--policy.n_obs_steps=2"], reuse=False)[1] == 62.5 and len(trained) == 5
 
 
 def test_a_resumed_run_trained_on_other_demos_is_reported_not_retrained(tmp_path, capsys):
