@@ -28,7 +28,7 @@ from torch.profiler import ProfilerActivity, profile
 
 import cost
 import train_speed
-from runner import _dataset
+from runner import ResultsFile, _dataset
 
 from lerobot_vpwem.data.in_memory import InMemoryLeRobotDataset
 from lerobot_cli import machine
@@ -46,7 +46,8 @@ def preset(name: str, out: Path) -> tuple[list[str], int]:
     """lerobot-train flags (dataset + policy) and batch size of a preset configuration."""
     if name in train_speed.CONFIGS:
         task, budget, base = train_speed.CONFIGS[name]
-        dataset = _dataset(task, budget, out, {"datasets": {}})
+        with ResultsFile(out).update() as results:  # reuses the demos it collected before, as the runner does
+            dataset = _dataset(task, budget, out, results)
         return [f"--dataset.repo_id=local/{dataset.name}", f"--dataset.root={dataset}", *base, *task.policy_flags], budget.batch_size
     if name == "aloha_end_to_end":
         from lerobot_vpwem.data.synthetic_aloha import make_synthetic_aloha

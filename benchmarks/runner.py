@@ -249,6 +249,7 @@ class ResultsFile:
     @contextmanager
     def update(self) -> Iterator[dict]:
         """The file's current content, to change in place; written back on exit, the lock held throughout."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
         with open(self.lock_path, "a") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
             results = self.read()
