@@ -13,7 +13,10 @@ tokens the denoiser reads) tells the targets apart:
 removes that jitter: if the memory then separates the targets but the policy still fails, the denoiser is
 not reading the memory. Success per target is reported at the end and, without ``--hold-still``, the fraction
 of episodes whose pointer the policy moved off 0 by the success radius before the go step (an early guess that
-its later steps may keep, since the pointer is observed), with their success.
+its later steps may keep, since the pointer is observed), with their success. Where the failures go: for each
+cued target, the fraction of its episodes that ended nearest each target; and how the targets lie in the cue
+frame's embedding and in the memory before the go step (distances between their mean rows: a cue embedded
+between two others on a line can be told apart by a nearest centroid yet read as a blend of them).
 
     python benchmarks/memory_probe.py --policy-path outputs/train/checkpoints/last/pretrained_model
 
@@ -55,6 +58,22 @@ def separation(features: Tensor, labels: Tensor) -> tuple[float, float]:
     return float((predicted == labels).double().mean()), float(shift)
 
 
+def centroid_distances(features: Tensor, labels: Tensor) -> list[list[float]]:
+    """features (E, F), labels (E,) in [0, K). Returns the (K, K) distances between the per-target mean rows: how
+    the targets lie relative to each other, e.g. one between two others on a line, which a nearest-centroid
+    accuracy does not show."""
+    features = features.flatten(1).double()
+    means = torch.stack([features[labels == k].mean(0) for k in labels.unique()])  # (K, F)
+    return torch.cdist(means, means).round(decimals=3).tolist()
+
+
+def ended_nearest(finals: np.ndarray, targets: np.ndarray, labels: np.ndarray) -> list[list[float]]:
+    """finals (E, P) final pointers, targets (K, P), labels (E,). Row k: the fraction of target-k episodes that
+    ended nearest each target (the diagonal is the right one)."""
+    nearest = np.linalg.norm(finals[:, None] - targets[None], axis=-1).argmin(1)  # (E,)
+    return [[round(float((nearest[labels == k] == j).mean()), 3) for j in range(len(targets))] for k in range(len(targets))]
+
+
 def load_memory_policy(path: Path):
     """Any VPWEM-family checkpoint written by lerobot-train, with its pre/post-processors."""
     policy, preprocessor, postprocessor = load_policy(path)
@@ -82,11 +101,15 @@ def probe(
         stacked = {key: np.stack([obs[key] for obs in observations]) for key in observations[0]}
         batch = preprocessor({**preprocess_observation(stacked), "task": [""] * len(envs)})
         actions = postprocessor(policy.select_action(batch)).numpy()  # (E, 1)
+        if t == 0:  # the newest working-memory token: the embedding of the cue frame
+            cue_frame = centroid_distances(policy.memory_state.window[:, -1], labels)
         if t % every == 0 or t == probe_env.go_step - 1:
             memory = policy.episodic_memory.flatten(1)  # (E, M * D)
             accuracy, shift = separation(memory, labels)
             pushed = max(0, (t - config.n_obs_steps) // config.subsample_ratio + 1)
             rows.append({"step": t, "frames_pushed": pushed, "accuracy": accuracy, "cue_shift": shift})
+            if t == probe_env.go_step - 1:
+                memory_before_go = centroid_distances(memory, labels)
         if hold_still and t < probe_env.go_step:
             actions = np.stack([cue_recall_expert(env) for env in envs])
         if t < probe_env.go_step:
@@ -100,6 +123,9 @@ def probe(
         "success_per_target": per_target,
         "chance": 1 / probe_env.n_choices,
         "success": success.tolist(),  # per episode
+        "ended_nearest": ended_nearest(finals, probe_env.targets, labels.numpy()),  # (K, K), rows: the cued target
+        "cue_frame_distances": cue_frame,  # (K, K) between the targets' mean cue-frame embeddings
+        "memory_distances_before_go": memory_before_go,  # (K, K) the same for the memory the go step reads
         "moved_before_go": None if hold_still else moved.tolist(),  # per episode; the expert's hold never moves
     }
 
@@ -113,11 +139,20 @@ def early_moves(result: dict) -> dict:
     }
 
 
+def _matrix(title: str, rows: list[list[float]]) -> str:
+    header = " | ".join(str(j) for j in range(len(rows)))
+    lines = [f"{title}:", "", f"| target | {header} |", "|---" * (len(rows) + 1) + "|"]
+    return "\n".join(lines + [f"| {k} | " + " | ".join(f"{v:.2f}" for v in row) + " |" for k, row in enumerate(rows)])
+
+
 def table(result: dict) -> str:
     lines = ["| step | frames pushed | target accuracy | cue shift |", "|---|---|---|---|"]
     lines += [f"| {r['step']} | {r['frames_pushed']} | {r['accuracy']:.2f} | {r['cue_shift']:.3f} |" for r in result["rows"]]
     rates = ", ".join(f"{rate:.2f}" for rate in result["success_per_target"])
     text = "\n".join(lines) + f"\n\nsuccess per target: {rates} (chance accuracy {result['chance']:.2f})"
+    text += "\n\n" + _matrix("cued target -> ended nearest target (fraction of its episodes)", result["ended_nearest"])
+    text += "\n\n" + _matrix("distances between the targets' mean cue-frame embeddings", result["cue_frame_distances"])
+    text += "\n\n" + _matrix("the same for the memory before the go step", result["memory_distances_before_go"])
     if result["moved_before_go"] is None:  # --hold-still: the expert held the pointer
         return text
     moves = early_moves(result)

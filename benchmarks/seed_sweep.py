@@ -115,6 +115,13 @@ HYPOTHESES = [
         )
         for family, policy_type in (("DP-VPWEM", "vpwem"), ("MaIL-VPWEM", "mail_vpwem"))
     ),
+    # Where DP-VPWEM still fails with that recipe the memory tells the cues apart perfectly, yet the denoiser
+    # sends one cue to two targets: the encoder put that cue's frame between the other two on a line, so its
+    # memory lies between theirs. Give the denoiser a non-linear reading of the whole memory at every frame.
+    Variant(
+        "DP-VPWEM memory batch-norm + encoder grad + gate (full first write) + BPTT 20 + memory fusion",
+        (*GATE_FULL, BPTT_20, "--policy.memory_fusion=mlp"),
+    ),
     # Gate + BPTT carries the cue when a loss asks the memory for it directly (benchmarks/compressor_copy.py), but in
     # the policy the denoiser's loss alone does so on some seeds only: add the recall loss as that direct signal.
     *(
@@ -148,7 +155,9 @@ def probe_memory(checkpoint: Path, task: Task) -> dict:
     (large early, ~0 before the go step); ``hold_still_success`` (the expert acts until the go step, the policy
     after it) separates reading the memory from the policy's own drift over the delay; ``moved_before_go`` (the
     fraction of the policy's own episodes whose pointer left 0 before the go step) and ``success_when_moved``
-    tell whether that drift is an early guess.
+    tell whether that drift is an early guess; ``hold_still_ended_nearest`` (per cued target, where its held-still
+    episodes ended) and ``cue_frame_distances`` (between the targets' mean cue-frame embeddings) tell a cue read
+    as another target from one read as a blend of two.
     """
     if not PreTrainedConfig.from_pretrained(checkpoint).use_episodic_memory:
         return {}  # a memory-off row: nothing to probe
@@ -163,6 +172,8 @@ def probe_memory(checkpoint: Path, task: Task) -> dict:
         "cue_shift_by_step": {str(r["step"]): round(r["cue_shift"], 4) for r in own["rows"] if r["step"] < go_step},
         "hold_still_success": round(sum(held["success_per_target"]) / len(held["success_per_target"]), 3),
         **early_moves(own),
+        "hold_still_ended_nearest": held["ended_nearest"],
+        "cue_frame_distances": own["cue_frame_distances"],
     }
 
 

@@ -323,6 +323,17 @@ def test_compressor_copy_puts_the_cue_in_the_first_frames_and_the_loss_past_the_
     assert not [name for name in compressor_copy.VARIANTS if "," in name]  # --variants splits on commas
 
 
+def test_the_probe_says_where_each_cue_s_episodes_ended_and_how_the_cues_lie_in_the_embedding():
+    targets = np.array([[-0.75], [0.0], [0.75]])
+    labels = np.array([0, 0, 0, 0, 1, 1, 2, 2])
+    finals = np.array([[-0.7], [0.7], [0.74], [-0.2], [0.1], [0.0], [0.75], [0.3]])  # cue 0 sent to 0, 2, 2, 1
+    assert memory_probe.ended_nearest(finals, targets, labels) == [[0.25, 0.25, 0.5], [0.0, 1.0, 0.0], [0.0, 0.5, 0.5]]
+    # Cue 0 embedded half-way between cues 1 and 2: its distances to them add up to theirs (collinear).
+    centres = torch.tensor([[1.0, 0.0], [0.0, 0.0], [2.0, 0.0]])
+    distances = memory_probe.centroid_distances(centres[torch.tensor(labels)] + 0.0, torch.tensor(labels))
+    assert distances == [[0.0, 1.0, 1.0], [1.0, 0.0, 2.0], [1.0, 2.0, 0.0]]
+
+
 def test_memory_probe_runs_on_a_saved_checkpoint(tmp_path):
     _save_cue_recall_policy(tmp_path / "model")
     args = ["--policy-path", str(tmp_path / "model"), "--cue-steps", "1", "--go-step", "8", "--episode-length", "10",
@@ -337,6 +348,12 @@ def test_memory_probe_runs_on_a_saved_checkpoint(tmp_path):
     assert result["moved_before_go"] is None and len(result["success"]) == 6  # the expert held the pointer
     report = (tmp_path / "probe" / "probe.md").read_text()
     assert "| 9 | 3 |" in report and "pointer left 0" not in report
+    assert [sum(row) for row in result["ended_nearest"]] == pytest.approx([1.0] * 3)  # each cue's episodes, once
+    for key in ("cue_frame_distances", "memory_distances_before_go"):
+        matrix = np.array(result[key])
+        assert matrix.shape == (3, 3) and np.allclose(matrix, matrix.T) and not matrix.diagonal().any()
+    assert np.array(result["cue_frame_distances"])[~np.eye(3, dtype=bool)].min() > 0  # the cue frames differ
+    assert "ended nearest target" in report and "cue-frame embeddings" in report
     # The untrained policy's own actions (noise through the denoiser) leave 0 within the 8 delay steps.
     assert memory_probe.main([arg for arg in args if arg != "--hold-still"]) == 0
     result = json.loads((tmp_path / "probe" / "probe.json").read_text())
@@ -461,6 +478,7 @@ def test_seed_sweep_trains_a_two_stage_run_in_memory_and_probes_it(tmp_path):
     assert any(flag == f"--policy.frozen_encoder_path={stage1}/checkpoints/last/pretrained_model" for flag in run["flags"])
     assert 0.0 <= run["probe_accuracy"] <= 1.0 and run["cue_shift"] >= 0.0
     assert 0.0 <= run["hold_still_success"] <= 1.0
+    assert np.array(run["hold_still_ended_nearest"]).shape == np.array(run["cue_frame_distances"]).shape == (3, 3)
     go_step = seed_sweep.TASKS["cue_recall_delay38"].env["go_step"]
     assert list(run["cue_shift_by_step"]) == [*map(str, range(0, go_step, seed_sweep.PROBE_EVERY)), str(go_step - 1)]
     assert run["cue_shift_by_step"][str(go_step - 1)] == run["cue_shift"]
