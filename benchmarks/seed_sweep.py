@@ -122,6 +122,12 @@ HYPOTHESES = [
         "DP-VPWEM memory batch-norm + encoder grad + gate (full first write) + BPTT 20 + memory fusion",
         (*GATE_FULL, BPTT_20, "--policy.memory_fusion=mlp"),
     ),
+    # Or keep the cue frames apart where the collapse happens, in the encoder: a linear read-back of every encoded
+    # frame's state cannot decode a point between two others as anything but their blend.
+    Variant(
+        "DP-VPWEM memory batch-norm + encoder grad + gate (full first write) + BPTT 20 + observation reconstruction",
+        (*GATE_FULL, BPTT_20, "--policy.observation_reconstruction_weight=1"),
+    ),
     # Gate + BPTT carries the cue when a loss asks the memory for it directly (benchmarks/compressor_copy.py), but in
     # the policy the denoiser's loss alone does so on some seeds only: add the recall loss as that direct signal.
     *(

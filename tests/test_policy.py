@@ -9,6 +9,7 @@ from lerobot_vpwem.nn.denoiser import condition_mixing_mask, condition_visibilit
 from lerobot_vpwem.nn.ema import ExponentialMovingAverage
 from lerobot_vpwem.policies.mail_vpwem.configuration_mail_vpwem import MailVpwemConfig
 from lerobot_vpwem.policies.mail_vpwem.modeling_mail_vpwem import MailVpwemPolicy
+from lerobot_vpwem.policies.vpwem.batch import prepare_training_batch
 from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig
 from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy, memory_card_section, select_by_past_actions
 
@@ -489,6 +490,43 @@ def test_the_recall_loss_is_off_by_default_and_trains_the_compressor_when_on():
         tiny_config(memory_recall_weight=-1.0)
     with pytest.raises(ValueError, match="memory_recall_target"):
         tiny_config(memory_recall_target="logits")
+
+
+@pytest.mark.parametrize("through_memory", [False, True])
+def test_the_observation_reconstruction_loss_reads_back_the_states_of_every_frame_with_encoder_gradient(through_memory):
+    assert not any("reconstruction_head" in key for key in tiny_policy().state_dict())  # off by default
+    policy = tiny_policy(observation_reconstruction_weight=0.5, memory_encoder_grad=through_memory).eval()
+    batch = train_batch(policy, batch_size=8)
+    data = prepare_training_batch(batch, policy.config, policy.model.encoder.input_keys, check_finite=True)
+    torch.manual_seed(1)  # the same draws of memory frames as the losses below
+    history = policy._encode_history(data)
+    states = data.observations["observation.state"]  # (B, T, d) normalised, oldest first
+    window_only = policy.model.reconstruction_head.errors(history.working, states[:, -policy.config.n_obs_steps :])
+    if through_memory:  # the memory frames encoded with gradient count too
+        assert not torch.allclose(history.reconstruction, window_only.mean(1))
+    else:
+        torch.testing.assert_close(history.reconstruction, window_only.mean(1))
+    torch.manual_seed(1)
+    loss, info = policy(batch)
+    torch.manual_seed(1)
+    per_sample, _ = policy(batch, reduction="none")
+    torch.manual_seed(1)
+    torch.testing.assert_close(per_sample, policy.diffusion_loss(batch) + 0.5 * history.reconstruction)
+    assert info["reconstruction_loss"] == pytest.approx(history.reconstruction.mean().item(), rel=1e-5)
+    loss.backward()
+    assert policy.model.reconstruction_head.linear.weight.grad.abs().sum() > 0
+    assert policy.model.encoder.low_dim_mlp[0].weight.grad.abs().sum() > 0
+
+
+def test_the_observation_reconstruction_loss_refuses_what_it_cannot_train():
+    with pytest.raises(ValueError, match="observation_reconstruction_weight"):
+        tiny_config(observation_reconstruction_weight=-1.0)
+    with pytest.raises(ValueError, match="stage 2"):
+        tiny_config(observation_reconstruction_weight=1.0, frozen_encoder_path="stage1")
+    config = tiny_config(images=True, observation_reconstruction_weight=1.0)
+    config.input_features.pop("observation.state")
+    with pytest.raises(ValueError, match="observation_reconstruction_weight=0"):
+        config.validate_features()
 
 
 def test_select_action_and_predict_action_chunk_drivers_keep_the_same_memory():

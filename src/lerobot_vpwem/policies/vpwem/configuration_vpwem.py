@@ -156,6 +156,12 @@ class MemoryPolicyConfig(PreTrainedConfig):
     # None (auto, the default): `encoder_grad_by_default` of the policy type, off when the encoder is frozen
     # (`frozen_encoder_path`) or there is no episodic memory.
     memory_encoder_grad: bool | None = None
+    # Weight of an auxiliary loss (0 = the paper: none) that gives back, with one linear layer, each encoded
+    # frame's low-dimensional inputs (the normalised `observation.state` / `observation.environment_state`) from
+    # its embedding: the window frames, and the memory frames encoded with gradient (`memory_encoder_grad`).
+    # Without it nothing stops training from embedding a cue between two other cues on a line, where the denoiser
+    # reads it as their blend (nn/reconstruction.py). Needs low-dim inputs and a trained encoder.
+    observation_reconstruction_weight: float = 0.0
 
     # --- Denoiser input ---------------------------------------------------------------------------
     denoiser_dropout: float = 0.1  # dropout of the denoiser's input token embeddings (any denoiser)
@@ -289,6 +295,15 @@ class MemoryPolicyConfig(PreTrainedConfig):
         _require(self.compressor_lr_scale > 0, f"`compressor_lr_scale` must be > 0, got {self.compressor_lr_scale}.")
         _require(self.compressor_bptt_pushes >= 0, f"`compressor_bptt_pushes` must be >= 0, got {self.compressor_bptt_pushes}.")
         _require(self.memory_recall_weight >= 0, f"`memory_recall_weight` must be >= 0, got {self.memory_recall_weight}.")
+        _require(
+            self.observation_reconstruction_weight >= 0,
+            f"`observation_reconstruction_weight` must be >= 0, got {self.observation_reconstruction_weight}.",
+        )
+        _require(
+            self.observation_reconstruction_weight == 0 or self.frozen_encoder_path is None,
+            "`observation_reconstruction_weight` trains the encoder, but `frozen_encoder_path` freezes it: set "
+            "`observation_reconstruction_weight=0` for stage 2 (give it to stage 1).",
+        )
         _require(0.0 <= self.ema_decay < 1.0, f"`ema_decay` must be in [0, 1), got {self.ema_decay}.")
         _require_divides("compressor_heads", self.compressor_heads, self.dim_model)
         _require(
@@ -382,6 +397,12 @@ class MemoryPolicyConfig(PreTrainedConfig):
                 "VPWEM needs at least one input among `observation.state`, `observation.environment_state` "
                 "and `observation.image(s).*`; the dataset's input features are "
                 f"{sorted(self.input_features)}."
+            )
+        if self.observation_reconstruction_weight > 0 and not low_dim:
+            raise ValueError(
+                "`observation_reconstruction_weight` reconstructs `observation.state` / "
+                "`observation.environment_state`, and this dataset has neither (its inputs: "
+                f"{sorted(self.input_features)}): set `--policy.observation_reconstruction_weight=0`."
             )
         for key, ft in self.input_features.items():
             if ft.type is FeatureType.VISUAL and len(ft.shape) != 3:

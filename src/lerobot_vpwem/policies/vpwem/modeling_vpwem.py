@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -28,6 +28,7 @@ from lerobot_vpwem.nn.denoiser import CausalTransformerDenoiser, MemoryCondition
 from lerobot_vpwem.nn.ema import ExponentialMovingAverage
 from lerobot_vpwem.nn.encoder import ObservationEncoder
 from lerobot_vpwem.nn.recall import MemoryRecallHead
+from lerobot_vpwem.nn.reconstruction import ObservationReconstructionHead
 from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig
 from lerobot_vpwem.policies.vpwem.control_rate import ControlRateCheck
 from lerobot_vpwem.policies.vpwem.embedding_store import (
@@ -75,6 +76,10 @@ class VpwemModel(nn.Module):
             MemoryRecallHead(config.dim_model, config.n_memory_tokens, residual=config.memory_recall_target == "residual")
             if config.memory_recall_weight > 0 and config.use_episodic_memory
             else None
+        )
+        low_dim = sum(config.input_features[key].shape[0] for key in self.encoder.low_dim_keys)
+        self.reconstruction_head = (
+            ObservationReconstructionHead(config.dim_model, low_dim) if config.observation_reconstruction_weight > 0 else None
         )
         # Identity for memory_norm="none", so such checkpoints hold no extra weights.
         self.memory_norm = (
@@ -134,6 +139,7 @@ class EncodedHistory:
     episodic: Tensor | None  # (B, M, D) episodic memory; None without episodic memory
     info: dict  # scalars to log
     recall: Tensor | None  # (B,) auxiliary recall error (memory_recall_weight > 0)
+    reconstruction: Tensor | None = None  # (B,) observation reconstruction error (observation_reconstruction_weight > 0)
 
 
 @dataclass(frozen=True)
@@ -280,10 +286,15 @@ class VpwemPolicy(PreTrainedPolicy):
         per_sample, total = self._denoising_loss(data, history)
         info = history.info
         info["loss"] = per_sample.mean().item()
-        if history.recall is not None:  # (B,) auxiliary recall error, 0 for samples that pushed nothing
-            info["recall_loss"] = history.recall.mean().item()
-            per_sample = per_sample + self.config.memory_recall_weight * history.recall
-            total = total + self.config.memory_recall_weight * history.recall.mean()
+        auxiliary = (
+            ("recall_loss", self.config.memory_recall_weight, history.recall),  # 0 for samples that pushed nothing
+            ("reconstruction_loss", self.config.observation_reconstruction_weight, history.reconstruction),
+        )
+        for name, weight, error in auxiliary:  # error (B,) or None when that loss is off
+            if error is not None:
+                info[name] = error.mean().item()
+                per_sample = per_sample + weight * error
+                total = total + weight * error.mean()
         if reduction == "none":
             return per_sample, info
         return total, info
@@ -329,7 +340,7 @@ class VpwemPolicy(PreTrainedPolicy):
             working = encoder(_flatten_time({key: value[:, -n_obs:] for key, value in history.items()}))
             working = working.view(batch_size, n_obs, -1)
         if self.model.compressor is None:
-            return EncodedHistory(working, None, {}, None)
+            return EncodedHistory(working, None, {}, None, self._reconstruction_error(history, working))
 
         frames = self._memory_schedule(data.frame_index, config.delta_window_history)
         # The paper encodes memory frames without gradient; memory_encoder_grad lets the loss reach the slots that
@@ -342,7 +353,33 @@ class VpwemPolicy(PreTrainedPolicy):
         )
         with record_function("vpwem.encode_memory_frames"):
             memory_frames = self._encode_memory_frames(history, frames.positions, frames.valid, grad_from)
-        return self._compress(working, memory_frames, frames)
+        reconstruction = self._reconstruction_error(history, working, memory_frames[:, grad_from:], frames, grad_from)
+        return replace(self._compress(working, memory_frames, frames), reconstruction=reconstruction)
+
+    def _reconstruction_error(
+        self,
+        history: dict[str, Tensor],
+        working: Tensor,
+        memory_frames: Tensor | None = None,
+        frames: MemoryFrames | None = None,
+        grad_from: int = 0,
+    ) -> Tensor | None:
+        """(B,) mean error of the linear read-back of each frame's low-dim inputs over a sample's window frames
+        (working (B, L, D)) and the memory slots >= ``grad_from`` (``memory_frames`` (B, K', D), those encoded with
+        gradient); None when the loss is off. ``history`` holds the fetched frames, normalised, oldest first."""
+        head = self.model.reconstruction_head
+        if head is None:
+            return None
+        inputs = torch.cat([history[key] for key in self.model.encoder.low_dim_keys], dim=-1)  # (B, T, d)
+        total = head.errors(working, inputs[:, -working.shape[1] :]).sum(1)  # (B,)
+        count = torch.full_like(total, working.shape[1])
+        if memory_frames is not None and memory_frames.shape[1] > 0:
+            rows = torch.arange(inputs.shape[0], device=inputs.device)[:, None]
+            targets = inputs[rows, frames.positions[:, grad_from:]]  # (B, K', d)
+            valid = frames.valid[:, grad_from:].to(total.dtype)
+            total = total + (head.errors(memory_frames, targets) * valid).sum(1)
+            count = count + valid.sum(1)
+        return total / count
 
     def _memory_schedule(self, current: Tensor, history_frames: int) -> MemoryFrames:
         """The frames each sample (episode frame index ``current`` (B,)) has pushed, within ``history_frames``
