@@ -128,6 +128,13 @@ HYPOTHESES = [
         "DP-VPWEM memory batch-norm + encoder grad + gate (full first write) + BPTT 20 + observation reconstruction",
         (*GATE_FULL, BPTT_20, "--policy.observation_reconstruction_weight=1"),
     ),
+    # MaIL-VPWEM reads the same memory on every seed. Its Mamba denoiser has no attention; the transformer's
+    # cross-attention drops 30 % of its weights in training (Chi's default), so the one or two memory tokens that
+    # carry the cue are often unread: train the transformer with attention dropout 0.
+    Variant(
+        "DP-VPWEM memory batch-norm + encoder grad + gate (full first write) + BPTT 20 + attention dropout 0",
+        (*GATE_FULL, BPTT_20, "--policy.denoiser_attn_dropout=0"),
+    ),
     # Gate + BPTT carries the cue when a loss asks the memory for it directly (benchmarks/compressor_copy.py), but in
     # the policy the denoiser's loss alone does so on some seeds only: add the recall loss as that direct signal.
     *(
