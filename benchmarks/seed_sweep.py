@@ -128,6 +128,12 @@ HYPOTHESES = [
         "DP-VPWEM memory batch-norm + encoder grad + gate (full first write) + BPTT 20 + observation reconstruction",
         (*GATE_FULL, BPTT_20, "--policy.observation_reconstruction_weight=1"),
     ),
+    # Both: cue frames kept apart in the encoder, and read non-linearly from the memory.
+    Variant(
+        "DP-VPWEM memory batch-norm + encoder grad + gate (full first write) + BPTT 20 + memory fusion + observation "
+        "reconstruction",
+        (*GATE_FULL, BPTT_20, "--policy.memory_fusion=mlp", "--policy.observation_reconstruction_weight=1"),
+    ),
     # MaIL-VPWEM reads the same memory on every seed. Its Mamba denoiser has no attention; the transformer's
     # cross-attention drops 30 % of its weights in training (Chi's default), so the one or two memory tokens that
     # carry the cue are often unread: train the transformer with attention dropout 0.
