@@ -1,10 +1,11 @@
 """Auxiliary observation-reconstruction loss: the encoder keeps every direction of what it sees.
 
 The diffusion loss asks the observation encoder only for what an action needs. A cue that matters a hundred
-frames later gets almost no say in how its frame is embedded (the frames that carry it are encoded long before
-any action depends on it), so training can squeeze the cues onto a line, one between the two others: the memory
-still tells them apart by distance, but the denoiser reads the middle cue as a blend of its neighbours and sends
-it to either one (docs/memory_sweep.md). One linear layer that must give back each frame's low-dimensional
+frames later gets little say in how its frame is embedded (of the samples that encode the cue frame with gradient,
+only the few at the decision depend on the cue, and their gradient reaches it through many compressor passes), so
+training can squeeze the cues onto a line, one between the two others: the memory still tells them apart by
+distance, but the denoiser reads the middle cue as a blend of its neighbours and sends it to either one
+(docs/memory_sweep.md: alone, this loss kept the cues apart without lifting success at 3000 steps). One linear layer that must give back each frame's low-dimensional
 inputs from its embedding cannot decode a point between two others as anything but a blend of theirs, so
 minimising it keeps distinct inputs affinely apart in the embedding, at the cost of a matrix product per frame.
 """

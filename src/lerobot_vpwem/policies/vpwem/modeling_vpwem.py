@@ -353,7 +353,7 @@ class VpwemPolicy(PreTrainedPolicy):
         )
         with record_function("vpwem.encode_memory_frames"):
             memory_frames = self._encode_memory_frames(history, frames.positions, frames.valid, grad_from)
-        reconstruction = self._reconstruction_error(history, working, memory_frames[:, grad_from:], frames, grad_from)
+        reconstruction = self._reconstruction_error(history, working, memory_frames, frames, grad_from)
         return replace(self._compress(working, memory_frames, frames), reconstruction=reconstruction)
 
     def _reconstruction_error(
@@ -365,19 +365,19 @@ class VpwemPolicy(PreTrainedPolicy):
         grad_from: int = 0,
     ) -> Tensor | None:
         """(B,) mean error of the linear read-back of each frame's low-dim inputs over a sample's window frames
-        (working (B, L, D)) and the memory slots >= ``grad_from`` (``memory_frames`` (B, K', D), those encoded with
-        gradient); None when the loss is off. ``history`` holds the fetched frames, normalised, oldest first."""
+        (working (B, L, D)) and the memory slots >= ``grad_from`` of ``memory_frames`` (B, K, D), those encoded with
+        gradient; None when the loss is off. ``history`` holds the fetched frames, normalised, oldest first."""
         head = self.model.reconstruction_head
         if head is None:
             return None
         inputs = torch.cat([history[key] for key in self.model.encoder.low_dim_keys], dim=-1)  # (B, T, d)
         total = head.errors(working, inputs[:, -working.shape[1] :]).sum(1)  # (B,)
         count = torch.full_like(total, working.shape[1])
-        if memory_frames is not None and memory_frames.shape[1] > 0:
+        if memory_frames is not None:  # no slot with gradient: K' = 0 adds nothing
             rows = torch.arange(inputs.shape[0], device=inputs.device)[:, None]
             targets = inputs[rows, frames.positions[:, grad_from:]]  # (B, K', d)
             valid = frames.valid[:, grad_from:].to(total.dtype)
-            total = total + (head.errors(memory_frames, targets) * valid).sum(1)
+            total = total + (head.errors(memory_frames[:, grad_from:], targets) * valid).sum(1)
             count = count + valid.sum(1)
         return total / count
 
