@@ -376,7 +376,10 @@ def test_memory_gate_adds_a_trained_write_gate_initialised_to_the_training_push_
     loss, _ = policy(train_batch(policy, batch_size=8))
     loss.backward()
     assert gate.weight.grad is not None and gate.weight.grad.abs().sum() > 0
-    assert "| memory write gate (`memory_gate`) | on, first write in full |" in memory_card_section(policy.config)
+    card = memory_card_section(policy.config)
+    assert "| memory write gate (`memory_gate`) | on, first write in full |" in card
+    assert "| backpropagation through the last K memory pushes (`compressor_bptt_pushes`) | 2 |" in card
+    assert "| auxiliary losses | none |" in card
     assert policy.model.compressor.full_first_write  # the default: a row's first pass is the memory
     blend = tiny_policy(memory_gate=True, memory_gate_first_write="blend")
     assert not blend.model.compressor.full_first_write
@@ -516,6 +519,7 @@ def test_the_observation_reconstruction_loss_reads_back_the_states_of_every_fram
     loss.backward()
     assert policy.model.reconstruction_head.linear.weight.grad.abs().sum() > 0
     assert policy.model.encoder.low_dim_mlp[0].weight.grad.abs().sum() > 0
+    assert "| auxiliary losses | observation reconstruction x 0.5 |" in memory_card_section(policy.config)
 
 
 def test_the_observation_reconstruction_loss_refuses_what_it_cannot_train():

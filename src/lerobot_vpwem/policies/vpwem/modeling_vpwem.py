@@ -641,6 +641,9 @@ def memory_card_section(config: VpwemConfig) -> str:
          if c.memory_gate and c.use_episodic_memory else "off"),
         ("memory normalisation (`memory_norm`)", c.memory_norm if c.use_episodic_memory else "-"),
         ("encoder trained through the memory", "yes" if c.trains_encoder_through_memory else "no"),
+        ("memory fusion into the working memory (`memory_fusion`)", c.memory_fusion),
+        ("backpropagation through the last K memory pushes (`compressor_bptt_pushes`)", c.compressor_bptt_pushes or "off"),
+        ("auxiliary losses", _auxiliary_losses(c)),
         ("training history", history),
         ("training dataset fps", c.dataset_fps),
         ("longest training episode (frames)", c.longest_training_episode),
@@ -653,6 +656,16 @@ def memory_card_section(config: VpwemConfig) -> str:
         "and run it at the training dataset's frame rate (the push schedule counts frames).\n\n"
         f"| setting | value |\n|---|---|\n{table}\n"
     )
+
+
+def _auxiliary_losses(config: VpwemConfig) -> str:
+    """The training losses beside the diffusion loss, with their weights, for the model card."""
+    losses = [
+        f"memory recall ({config.memory_recall_target}) x {config.memory_recall_weight:g}" if config.memory_recall_weight else "",
+        f"observation reconstruction x {config.observation_reconstruction_weight:g}"
+        if config.observation_reconstruction_weight else "",
+    ]
+    return ", ".join(loss for loss in losses if loss) or "none"
 
 
 def select_by_past_actions(samples: Tensor, executed: Tensor | None, step: Tensor, n_past: int) -> Tensor:
