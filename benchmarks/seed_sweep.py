@@ -28,11 +28,16 @@ import argparse
 import json
 from dataclasses import replace
 
+import numpy as np
 import runner
 from lerobot.configs.policies import PreTrainedConfig
+from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+from lerobot.utils.constants import OBS_STATE
 from baselines_cue_recall import TASK
 from memory_probe import early_moves, load_memory_policy, probe
 from runner import Budget, Task, Variant
+
+from lerobot_vpwem.envs.cue_recall import CueRecall
 
 from lerobot_cli import EVAL_SEED, mean_std
 from presets import (
@@ -218,7 +223,7 @@ def main() -> None:
     if not known.report_only:
         runner.main(BENCHMARK)
     runs = json.loads((known.out / "results.json").read_text())["runs"]
-    text = hypothesis_table(runs) + "\n" + per_run_table(runs)
+    text = hypothesis_table(runs) + "\n" + per_run_table(runs) + "\n" + targets_table(runs)
     (known.out / "hypotheses.md").write_text(text)
     print(text)
 
@@ -263,6 +268,40 @@ def per_run_table(runs: list[dict]) -> str:
             f"{moved} | {over_delay} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def targets_table(runs: list[dict]) -> str:
+    """Per task: how many demos and evaluation episodes cue each target. The demos come from a few env seeds, so
+    the targets are not balanced, and a run that fails on one cue loses that cue's share of the episodes."""
+    lines = ["| task | demos per target | evaluation episodes per target |", "|---|---|---|"]
+    recorded: dict[tuple, list[Path]] = {}  # one dataset name per demo count: the collection is seeded
+    for r in runs:
+        recorded.setdefault((r["task"], Path(r["dataset"]).name, r["eval_episodes"]), []).append(Path(r["dataset"]))
+    for (task_name, dataset, episodes), roots in sorted(recorded.items()):
+        root = next((root for root in roots if root.exists()), None)
+        demos = "-" if root is None else " / ".join(map(str, demo_targets(root)))
+        evaluation = " / ".join(map(str, eval_targets(TASKS[task_name], episodes)))
+        lines.append(f"| {task_name} ({dataset}, {episodes} evaluation episodes) | {demos} | {evaluation} |")
+    return "\n".join(lines) + "\n"
+
+
+def demo_targets(root: Path) -> list[int]:
+    """Demos per target of a CueRecall dataset: the cue one-hot of each episode's first frame."""
+    meta = LeRobotDatasetMetadata("local/sweep", root=root)
+    frames = LeRobotDataset("local/sweep", root=root).hf_dataset
+    cue = [i for i, name in enumerate(meta.features[OBS_STATE]["names"]) if name.startswith("cue_")]
+    first = [np.asarray(frames[int(start)][OBS_STATE])[cue] for start in meta.episodes["dataset_from_index"]]
+    return np.bincount(np.argmax(first, axis=1), minlength=len(cue)).tolist()
+
+
+def eval_targets(task: Task, episodes: int) -> list[int]:
+    """Evaluation episodes per target: the target that ``lerobot-eval``'s env seeds draw."""
+    env = CueRecall(**task.env)
+    drawn = []
+    for episode in range(episodes):
+        env.reset(seed=EVAL_SEED + episode)
+        drawn.append(env.target_index)
+    return np.bincount(drawn, minlength=env.n_choices).tolist()
 
 
 if __name__ == "__main__":

@@ -32,6 +32,8 @@ import runner  # noqa: E402
 import seed_sweep  # noqa: E402
 
 from presets import BN_ENCODER_GRAD, CUE_RECALL_CPU_FLAGS, PAPER_MEMORY_FLAGS  # noqa: E402
+from lerobot_vpwem.envs.collect import collect_dataset  # noqa: E402
+from lerobot_vpwem.envs.cue_recall import CueRecall  # noqa: E402
 from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy  # noqa: E402
 
 
@@ -558,3 +560,28 @@ def test_the_per_run_sweep_table_shows_early_moves_where_they_were_probed():
     rows = seed_sweep.per_run_table([new, never, old]).splitlines()[2:]
     assert [row.split(" | ")[3] for row in rows] == ["1", "2", "3"]
     assert [row.split(" | ")[8] for row in rows] == ["-", "0.25 (0.50)", "0.00 (-)"]
+
+
+def test_the_sweep_report_counts_the_demos_and_evaluation_episodes_of_each_target(tmp_path):
+    task = seed_sweep.TASKS["cue_recall_delay38"]
+    root = tmp_path / "data" / "cue_recall_delay38_6"
+    collect_dataset("cue_recall", root, n_episodes=6, seed=0, progress=False, **task.env)
+    env = CueRecall(**task.env)
+
+    def targets(seeds) -> list[int]:
+        counts = [0, 0, 0]
+        for seed in seeds:
+            env.reset(seed=seed)
+            counts[env.target_index] += 1
+        return counts
+
+    expected_demos = targets(range(6))  # the collector's env seeds
+    assert seed_sweep.demo_targets(root) == expected_demos
+    evaluation = seed_sweep.eval_targets(task, 50)
+    assert evaluation == targets(range(lerobot_cli.EVAL_SEED, lerobot_cli.EVAL_SEED + 50))
+    run = {"task": task.name, "dataset": str(root), "eval_episodes": 50}
+    moved = {**run, "dataset": str(tmp_path / "elsewhere" / root.name)}  # the same demos recorded under another --out
+    rows = seed_sweep.targets_table([run, moved]).splitlines()[2:]
+    demos = " / ".join(map(str, expected_demos))
+    assert rows == [f"| cue_recall_delay38 (cue_recall_delay38_6, 50 evaluation episodes) | {demos} | "
+                    f"{' / '.join(map(str, evaluation))} |"]
