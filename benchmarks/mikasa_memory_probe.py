@@ -21,10 +21,8 @@ see the same draws): where in the episode the memory lowers the loss, and so whe
 (a memory-off checkpoint gives the baseline; this part runs for it too).
 
 ``--replay N`` also feeds N demos frame by frame through ``select_action`` and reports the largest relative
-difference between that memory and the training path's (a train / inference mismatch would show here). It
-is ~0 only where training pushes the frames inference pushes (``history_sampling=dense`` with
-``memory_frame_choice=first``, as the MIKASA benchmark trains); ``strided`` or ``random`` training reads other
-frames of the same segments by design.
+difference between that memory and the training path's (``memory_replay.py``, which runs this check alone on any
+dataset: a train / inference mismatch would show here).
 
     python benchmarks/mikasa_memory_probe.py --policy-path RUN/train/checkpoints/last/pretrained_model \\
         --dataset outputs/bench_mikasa/data/stock_500 --frames 2,6,12,18
@@ -39,11 +37,10 @@ import sys
 from pathlib import Path
 
 import torch
-from checkpoints import load_policy
-from lerobot.datasets.factory import resolve_delta_timestamps
-from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import OBS_ENV_STATE
 from memory_probe import separation, write_probe
+from memory_replay import load_with_inference_weights, replay_gap, training_samples
 from torch.utils.data import default_collate
 
 
@@ -53,12 +50,6 @@ def cued_colour_column(names: list[str]) -> list[int]:
     if not columns:
         raise SystemExit(f"{OBS_ENV_STATE} has no cube*_visible columns ({names}): not a MIKASA state-mode dataset.")
     return columns
-
-
-def training_samples(policy, root: Path) -> LeRobotDataset:
-    """The dataset at ``root`` with the policy's delta windows: item i is training's sample at frame i."""
-    meta = LeRobotDatasetMetadata("local/probe", root=root)
-    return LeRobotDataset("local/probe", root=root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
 
 
 def probe(policy, preprocessor, dataset: LeRobotDataset, frames: list[int], n_episodes: int) -> list[dict]:
@@ -85,26 +76,6 @@ def probe(policy, preprocessor, dataset: LeRobotDataset, frames: list[int], n_ep
             for what, features in (("working", working), ("memory", episodic), ("condition", condition)):
                 rows.append({"frame": t, "what": what, "pushed": pushed, **_separation(features.flatten(1), labels[keep])})
     return rows
-
-
-def replay_gap(policy, preprocessor, dataset: LeRobotDataset, n_episodes: int) -> float:
-    """Largest relative difference, over every frame of the first ``n_episodes`` demos, between the episodic
-    memory that inference builds (the demo's frames fed one by one through ``select_action``) and the one
-    training computes for the same frame: a large value would be a train / inference mismatch."""
-    meta = dataset.meta
-    keys = policy.model.encoder.input_keys
-    worst = 0.0
-    with torch.no_grad():
-        for start, length in list(zip(meta.episodes["dataset_from_index"], meta.episodes["length"], strict=True))[:n_episodes]:
-            policy.reset()
-            for t in range(int(length)):
-                sample = default_collate([dataset[int(start) + t]])
-                newest = preprocessor({key: sample[key][:, -1] for key in keys})  # (1, ...) this frame only
-                policy.select_action(newest)
-                _, trained, _ = policy.encode_history(preprocessor(sample))  # (1, M, D)
-                trained = policy.model.normalize_memory(trained)  # as the denoiser reads it, like episodic_memory
-                worst = max(worst, float((policy.episodic_memory - trained).norm() / trained.norm()))
-    return worst
 
 
 def frame_loss(policy, preprocessor, dataset: LeRobotDataset, n_episodes: int, noise_draws: int) -> list[dict]:
@@ -156,15 +127,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--noise-draws", type=int, default=8, help="noise draws per sample for --frame-loss-episodes")
     parser.add_argument("--out", type=Path, default=Path("outputs/mikasa_memory_probe"))
     args = parser.parse_args(argv)
-    policy, preprocessor, _ = load_policy(args.policy_path)
+    policy, preprocessor, _ = load_with_inference_weights(args.policy_path)
     has_memory = getattr(policy.config, "use_episodic_memory", False)
     if not has_memory and not args.frame_loss_episodes:
         raise SystemExit(
             f"{args.policy_path} has no episodic memory: there is nothing to probe (--frame-loss-episodes still "
             "measures its per-frame loss)."
         )
-    # Probe the weights that act: the training path (encode_history) runs the online copy, inference the EMA.
-    policy.model.load_state_dict(policy.inference_model.state_dict())
     dataset = training_samples(policy, args.dataset)
     frames = [int(t) for t in args.frames.split(",")]
     rows = probe(policy, preprocessor, dataset, frames, args.episodes) if has_memory else []

@@ -25,6 +25,7 @@ import compressor_copy  # noqa: E402
 import lerobot_cli  # noqa: E402
 import long_square  # noqa: E402
 import memory_probe  # noqa: E402
+import memory_replay  # noqa: E402
 import mikasa_memory  # noqa: E402
 import mikasa_memory_probe  # noqa: E402
 import mikasa_outcomes  # noqa: E402
@@ -440,6 +441,24 @@ def test_mikasa_memory_probe_reads_the_cue_from_the_demos(tmp_path):
     assert "| 3 | memory | 1.0 |" in (tmp_path / "probe" / "probe.md").read_text()
     # The demos replayed through select_action build the memory that training computes.
     assert json.loads((tmp_path / "probe" / "probe.json").read_text())["replay_max_relative_difference"] < 1e-4
+
+
+@pytest.mark.parametrize(
+    "training_frames, matches",
+    [({"history_sampling": "dense", "memory_frame_choice": "first"}, True),  # the frames inference pushes
+     ({"history_sampling": "dense", "memory_frame_choice": "random"}, False)],  # other frames of each segment
+)
+def test_the_replay_check_tells_a_training_memory_that_matches_inference_from_one_that_does_not(
+    tmp_path, capsys, training_frames, matches
+):
+    _mikasa_shaped_dataset(tmp_path / "data", length=14)
+    _save_mikasa_shaped_policy(
+        tmp_path / "model", tmp_path / "data", memory_gate=True, compressor_bptt_pushes=2, **training_frames
+    )
+    args = ["--policy-path", str(tmp_path / "model"), "--dataset", str(tmp_path / "data"), "--episodes", "2"]
+    assert memory_replay.main(args) == 0
+    gap = float(capsys.readouterr().out.split("at most ")[1].split(" relative")[0])
+    assert (gap < 1e-4) == matches
 
 
 @pytest.mark.parametrize("memory", [True, False])
