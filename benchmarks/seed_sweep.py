@@ -33,11 +33,10 @@ import runner
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.utils.constants import OBS_STATE
+from lerobot_vpwem.envs.cue_recall import CueRecall
 from baselines_cue_recall import TASK
 from memory_probe import early_moves, load_memory_policy, probe
 from runner import Budget, Task, Variant
-
-from lerobot_vpwem.envs.cue_recall import CueRecall
 
 from lerobot_cli import EVAL_SEED, mean_std
 from presets import (
