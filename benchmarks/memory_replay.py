@@ -17,9 +17,9 @@ import argparse
 from pathlib import Path
 
 import torch
-from checkpoints import load_policy
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+from memory_probe import load_memory_policy
 from torch.utils.data import default_collate
 
 
@@ -49,12 +49,10 @@ def replay_gap(policy, preprocessor, dataset: LeRobotDataset, n_episodes: int) -
     return worst
 
 
-def load_with_inference_weights(path: Path):
-    """``load_policy`` with the EMA weights copied into the training path, so that both paths run the weights
-    that act (``encode_history`` runs the online copy, inference the EMA)."""
-    policy, preprocessor, postprocessor = load_policy(path)
+def use_inference_weights(policy) -> None:
+    """Copy the EMA weights into the training path, so that both paths run the weights that act
+    (``encode_history`` runs the online copy, inference the EMA)."""
     policy.model.load_state_dict(policy.inference_model.state_dict())
-    return policy, preprocessor, postprocessor
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,9 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dataset", type=Path, required=True, help="root of the policy's training dataset")
     parser.add_argument("--episodes", type=int, default=3, help="demos replayed through select_action")
     args = parser.parse_args(argv)
-    policy, preprocessor, _ = load_with_inference_weights(args.policy_path)
-    if not getattr(policy.config, "use_episodic_memory", False):
-        raise SystemExit(f"{args.policy_path} has no episodic memory: there is nothing to compare.")
+    policy, preprocessor, _ = load_memory_policy(args.policy_path)
+    use_inference_weights(policy)
     gap = replay_gap(policy, preprocessor, training_samples(policy, args.dataset), args.episodes)
     print(f"Inference vs training memory on {args.episodes} replayed demos: at most {gap:.2e} relative difference.")
     return 0

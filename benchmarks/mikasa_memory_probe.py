@@ -37,10 +37,11 @@ import sys
 from pathlib import Path
 
 import torch
+from checkpoints import load_policy
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import OBS_ENV_STATE
 from memory_probe import separation, write_probe
-from memory_replay import load_with_inference_weights, replay_gap, training_samples
+from memory_replay import replay_gap, training_samples, use_inference_weights
 from torch.utils.data import default_collate
 
 
@@ -127,7 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--noise-draws", type=int, default=8, help="noise draws per sample for --frame-loss-episodes")
     parser.add_argument("--out", type=Path, default=Path("outputs/mikasa_memory_probe"))
     args = parser.parse_args(argv)
-    policy, preprocessor, _ = load_with_inference_weights(args.policy_path)
+    policy, preprocessor, _ = load_policy(args.policy_path)
+    use_inference_weights(policy)
     has_memory = getattr(policy.config, "use_episodic_memory", False)
     if not has_memory and not args.frame_loss_episodes:
         raise SystemExit(

@@ -31,7 +31,7 @@ from dataclasses import replace
 import numpy as np
 import runner
 from lerobot.configs.policies import PreTrainedConfig
-from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import OBS_STATE
 from lerobot_vpwem.envs.cue_recall import CueRecall
 from baselines_cue_recall import TASK
@@ -286,8 +286,8 @@ def targets_table(runs: list[dict]) -> str:
 
 def demo_targets(root: Path) -> list[int]:
     """Demos per target of a CueRecall dataset: the cue one-hot of each episode's first frame."""
-    meta = LeRobotDatasetMetadata("local/sweep", root=root)
-    frames = LeRobotDataset("local/sweep", root=root).hf_dataset
+    dataset = LeRobotDataset("local/sweep", root=root)
+    meta, frames = dataset.meta, dataset.hf_dataset
     cue = [i for i, name in enumerate(meta.features[OBS_STATE]["names"]) if name.startswith("cue_")]
     first = [np.asarray(frames[int(start)][OBS_STATE])[cue] for start in meta.episodes["dataset_from_index"]]
     return np.bincount(np.argmax(first, axis=1), minlength=len(cue)).tolist()
