@@ -6,7 +6,10 @@ state and action, 50 fps, episodes of 150 and of 1500 frames. Rows:
 * ``DP L=2/8/32/128``: the memory-off policy (same encoder and denoiser) with an L-frame window;
 * ``DP-VPWEM end-to-end``: whole-episode history through LeRobot's delta windows (r = 20), encoder trained;
 * ``DP-VPWEM two-stage``: stage 2 on the embedding store of a frozen stage-1 encoder (whole episodes, r = 20),
-  at 150- and 1500-frame episodes, through stock ``lerobot-train`` and through ``lerobot-vpwem-train``.
+  at 150- and 1500-frame episodes, through stock ``lerobot-train`` and through ``lerobot-vpwem-train``;
+* both with the paper's memory recipe (``PAPER_MEMORY_FLAGS``) and, as ``default recipe`` rows, with
+  DP-VPWEM's defaults (write gate, BPTT through 20 pushes, memory fusion; end to end also the encoder gradient
+  through the memory and the observation reconstruction loss).
 
 Columns: parameters, trainable parameters, peak RSS of the training process, s/step (LeRobot's ``data_s`` +
 ``updt_s``, one loader-free process so they add up), the store's build time, and inference seconds per
@@ -35,7 +38,7 @@ import torch
 from train_speed import step_times
 
 from lerobot_cli import BIN, machine
-from presets import PAPER_MEMORY_FLAGS
+from presets import PAPER_MEMORY_FLAGS, RECIPE_ENCODER, RECIPE_MEMORY_PATH
 
 RATIO = 20
 BASE = (
@@ -60,8 +63,17 @@ def rows(frames_long: int, frames_short: int) -> list[dict]:
         {"name": f"DP-VPWEM two-stage ({frames_short}-frame episodes)", "data": frames_short, "stage2": True},
         {"name": "DP-VPWEM two-stage", "data": frames_long, "stage2": True},
         {"name": "DP-VPWEM two-stage, lerobot-vpwem-train", "data": frames_long, "stage2": True, "entry": "lerobot-vpwem-train"},
+        # The paper's recipe above; DP-VPWEM's defaults (gate, BPTT 20, fusion; end to end also the encoder
+        # gradient through the memory and the reconstruction loss) here.
+        {"name": "DP-VPWEM two-stage, default recipe", "data": frames_long, "stage2": True, "flags": RECIPE_MEMORY_PATH},
         dp[3],
         {"name": "DP-VPWEM end-to-end", "data": frames_long, "flags": (f"--policy.max_history_frames={frames_long}",), "slow": True},
+        {
+            "name": "DP-VPWEM end-to-end, default recipe",
+            "data": frames_long,
+            "flags": (f"--policy.max_history_frames={frames_long}", *RECIPE_MEMORY_PATH, *RECIPE_ENCODER),
+            "slow": True,
+        },
     ]
 
 
@@ -193,7 +205,7 @@ def main() -> None:
             continue
         flags = tuple(row.get("flags", ()))
         if row.get("stage2"):
-            flags = (f"--policy.frozen_encoder_path={stage1[row['data']]}",)
+            flags = (*flags, f"--policy.frozen_encoder_path={stage1[row['data']]}")
             store_s = build_store(stage1[row["data"]], data[row["data"]], args.out / "store", args.batch_size)
         steps = args.slow_steps if row.get("slow") else args.steps
         measured = train(row["name"], row.get("entry", "lerobot-train"), data[row["data"]], steps, flags)

@@ -144,10 +144,24 @@ VPWEM_NO_DROPOUT, VPWEM_DROPOUT_HALF = (
             (*VPWEM_ENCODER_GRAD.flags, f"--policy.memory_dropout={rate}"))
     for rate in (0, 0.5)
 )
+# CueRecall's delay-100 recipe (docs/memory_sweep.md) on top of that row: a write gate whose first pass writes in
+# full, back-propagation through the last 20 compressor passes, and a linear read-back of every encoded frame's
+# low-dim inputs (which keeps the cube positions and the cue colour apart in the encoder).
+VPWEM_ENCODER_GRAD_GATE_RECON = Variant(
+    "DP-VPWEM memory batch-norm + recall + memory fusion + encoder grad + gate (full first write) + BPTT 20 + "
+    "observation reconstruction",
+    (
+        *VPWEM_ENCODER_GRAD.flags,
+        "--policy.memory_gate=true",
+        "--policy.memory_gate_first_write=full",
+        "--policy.compressor_bptt_pushes=20",
+        "--policy.observation_reconstruction_weight=1",
+    ),
+)
 DELAY_TASKS = ("gap5", "gap30", "gap100", "gap300", "long")
 MEMORY_FIXES = [
     VPWEM_BN, VPWEM_COND, VPWEM_RECALL, VPWEM_RESIDUAL, VPWEM_RECALL_COND, VPWEM_RECALL_FUSION, VPWEM_ENCODER_GRAD,
-    VPWEM_BN_ENCODER_GRAD, VPWEM_NO_DROPOUT, VPWEM_DROPOUT_HALF,
+    VPWEM_BN_ENCODER_GRAD, VPWEM_NO_DROPOUT, VPWEM_DROPOUT_HALF, VPWEM_ENCODER_GRAD_GATE_RECON,
 ]
 VARIANTS = {
     name: [VPWEM, *MEMORY_FIXES, *([INPUT_CACHE] if name in DELAY_TASKS else []), MEMORY_OFF] for name in TASKS

@@ -1,7 +1,8 @@
 """Seed sweep on CueRecall (delay 38 / 100): does VPWEM learn to use its memory on every training seed?
 
 Trains K seeds of each hypothesis (a ``Variant``: one change against the paper's DP-VPWEM, ``PAPER_MEMORY_FLAGS``;
-the policy's defaults are the "memory batch-norm + encoder grad" row, which made memory use reliable) with the shared
+DP-VPWEM's defaults are the "... + gate (full first write) + BPTT 20 + memory fusion + observation reconstruction"
+row, which made memory use reliable at both delays) with the shared
 runner (``lerobot-vpwem-train`` by default: same losses as ``lerobot-train``, several times faster here),
 evaluates each with ``lerobot-eval`` on env seeds 10000+, and probes each final checkpoint with
 ``memory_probe.probe`` before it is deleted: the target accuracy from the episodic memory and the cue shift
@@ -62,7 +63,7 @@ BUDGETS = {
     "quick": Budget(episodes=60, steps=1500, batch_size=32, seeds=SEEDS, eval_episodes=50),
 }
 MEMORY_OFF = ("--policy.use_episodic_memory=false",)
-# The defaults + the write gate, its first pass blended into the empty-memory constant (as the gate rows were
+# Batch-norm + encoder grad (DP-VPWEM's defaults before the gate recipe) + the write gate, its first pass blended into the empty-memory constant (as the gate rows were
 # first run) or written in full (the gate's default since); + BPTT through the 20 pushes before the go step.
 GATE = (*BN_ENCODER_GRAD, "--policy.memory_gate=true")
 GATE_BLEND = (*GATE, "--policy.memory_gate_first_write=blend")

@@ -32,7 +32,13 @@ import mikasa_outcomes  # noqa: E402
 import runner  # noqa: E402
 import seed_sweep  # noqa: E402
 
-from presets import BN_ENCODER_GRAD, CUE_RECALL_CPU_FLAGS, PAPER_MEMORY_FLAGS  # noqa: E402
+from presets import (  # noqa: E402
+    BN_ENCODER_GRAD,
+    CUE_RECALL_CPU_FLAGS,
+    PAPER_MEMORY_FLAGS,
+    RECIPE_ENCODER,
+    RECIPE_MEMORY_PATH,
+)
 from lerobot_vpwem.envs.collect import collect_dataset  # noqa: E402
 from lerobot_vpwem.envs.cue_recall import CueRecall  # noqa: E402
 from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy  # noqa: E402
@@ -88,7 +94,18 @@ def test_paper_memory_flags_select_the_paper_and_a_row_s_later_flags_override_th
     paper = _parse_policy_flags(PAPER_MEMORY_FLAGS)
     row = _parse_policy_flags([*PAPER_MEMORY_FLAGS, *BN_ENCODER_GRAD])
     assert paper.memory_norm == "none" and not paper.trains_encoder_through_memory
+    assert not paper.memory_gate and paper.compressor_bptt_pushes == 0 and paper.memory_fusion == "none"
+    assert paper.observation_reconstruction_weight == 0
     assert row.memory_norm == "batch" and row.trains_encoder_through_memory
+
+
+def test_the_recipe_presets_spell_out_dp_vpwem_s_default_memory_recipe():
+    """The cost rows name "default recipe" what they pass explicitly on top of the paper's flags."""
+    row, default = _parse_policy_flags([*PAPER_MEMORY_FLAGS, *RECIPE_MEMORY_PATH, *RECIPE_ENCODER]), _parse_policy_flags([])
+    for name in ("memory_norm", "memory_gate", "memory_gate_first_write", "compressor_bptt_pushes", "memory_fusion"):
+        assert getattr(row, name) == getattr(default, name), name
+    assert row.trains_encoder_through_memory and default.trains_encoder_through_memory
+    assert row.observation_reconstruction_weight == default.memory_recipe.reconstruction_weight > 0
 
 
 @pytest.mark.parametrize("variant", seed_sweep.HYPOTHESES, ids=lambda variant: variant.slug)

@@ -1,9 +1,11 @@
 """VpwemPolicy: denoiser masks, EMA, stateful inference, save/load, determinism and input errors."""
 
+import json
 from pathlib import Path
 
 import pytest
 import torch
+from lerobot.configs import FeatureType, PolicyFeature
 
 from lerobot_vpwem.nn.denoiser import condition_mixing_mask, condition_visibility_mask
 from lerobot_vpwem.nn.ema import ExponentialMovingAverage
@@ -60,8 +62,8 @@ def test_memory_can_rewrite_working_tokens_but_never_shows_a_newer_frame(policy_
     assert not torch.allclose(changed[:, 3], base[:, 3])
     other_memory = denoiser.encode_condition(working, episodic + 1.0)
     assert not torch.allclose(other_memory[:, 2:], base[:, 2:])  # the memory reaches the working tokens
-    # Off by default: the paper's denoiser, no extra weights, working tokens independent of the memory.
-    plain = tiny_policy(policy_cls=policy_cls).model.denoiser
+    # Off in the paper's denoiser: no extra weights, working tokens independent of the memory.
+    plain = tiny_policy(policy_cls=policy_cls, memory_fusion="none").model.denoiser
     assert plain.condition_encoder is None and plain.memory_fusion is None
     torch.testing.assert_close(
         plain.encode_condition(working, episodic + 1.0)[:, 2:], plain.encode_condition(working, episodic)[:, 2:]
@@ -87,7 +89,8 @@ def test_memory_off_is_the_same_denoiser_without_memory_tokens():
     on, off = tiny_policy(), tiny_policy(use_episodic_memory=False)
     assert off.model.compressor is None and off.model.denoiser.memory_in is None
     assert off.config.observation_delta_indices == [-1, 0]
-    shapes_on = {k: v.shape for k, v in on.model.denoiser.state_dict().items() if not k.startswith(("memory_in", "cond_pos"))}
+    memory_only = ("memory_in", "memory_fusion", "cond_pos")
+    shapes_on = {k: v.shape for k, v in on.model.denoiser.state_dict().items() if not k.startswith(memory_only)}
     shapes_off = {k: v.shape for k, v in off.model.denoiser.state_dict().items() if not k.startswith("cond_pos")}
     assert shapes_on == shapes_off
 
@@ -180,7 +183,7 @@ def test_rows_are_independent_so_finished_envs_do_not_disturb_others():
         torch.manual_seed(2)
         outputs.append(torch.stack([policy.select_action(f) for f in sequence]))
     torch.testing.assert_close(outputs[0][:, 0], outputs[1][:, 0])
-    assert not torch.allclose(outputs[0][5:, 1], outputs[1][5:, 1])
+    assert not torch.equal(outputs[0][5:, 1], outputs[1][5:, 1])  # untrained: the actions saturate, but row 1 moved
 
 
 def test_determinism_under_seed():
@@ -368,7 +371,7 @@ def test_optimiser_groups_give_the_compressor_its_own_learning_rate():
 
 
 def test_memory_gate_adds_a_trained_write_gate_initialised_to_the_training_push_count():
-    assert tiny_policy().model.compressor.write_gate is None  # the paper's memory: the last pass's output
+    assert tiny_policy(memory_gate=False).model.compressor.write_gate is None  # the paper's: the last pass's output
     policy = tiny_policy(memory_gate=True, compressor_bptt_pushes=2).train()
     gate = policy.model.compressor.write_gate
     time_constants = 1 + gate.bias.detach().exp()  # 1 / (1 - sigmoid(b))
@@ -379,7 +382,7 @@ def test_memory_gate_adds_a_trained_write_gate_initialised_to_the_training_push_
     card = memory_card_section(policy.config)
     assert "| memory write gate (`memory_gate`) | on, first write in full |" in card
     assert "| backpropagation through the last K memory pushes (`compressor_bptt_pushes`) | 2 |" in card
-    assert "| auxiliary losses | none |" in card
+    assert "| auxiliary losses | observation reconstruction x 1 |" in card
     assert policy.model.compressor.full_first_write  # the default: a row's first pass is the memory
     blend = tiny_policy(memory_gate=True, memory_gate_first_write="blend")
     assert not blend.model.compressor.full_first_write
@@ -426,7 +429,8 @@ def test_diffusion_loss_is_the_training_loss_without_auxiliary_losses():
 def test_memory_encoder_grad_trains_the_encoder_through_the_memory_without_changing_the_loss():
     losses, gradients = [], []
     for through_memory in (False, True):
-        policy = tiny_policy(memory_encoder_grad=through_memory).eval()  # same weights; eval: no memory dropout
+        # Same weights; eval: no memory dropout; no reconstruction loss, which reads the memory frames with gradient.
+        policy = tiny_policy(memory_encoder_grad=through_memory, observation_reconstruction_weight=0).eval()
         batch = train_batch(policy, batch_size=8)
         torch.manual_seed(1)
         loss, _ = policy(batch)
@@ -447,7 +451,8 @@ def test_memory_encoder_grad_keeps_the_graph_only_of_frames_that_get_a_gradient(
     episodes = {"observation.state": torch.randn(4, 60, STATE_DIM)}
     gradients, frames_with_graph = [], []
     for every_frame in (False, True):
-        policy = tiny_policy(max_history_frames=60, compressor_bptt_pushes=bptt).eval()  # encoder grad: default on
+        # Encoder grad: default on; the reconstruction loss would read the extra frames with graph.
+        policy = tiny_policy(max_history_frames=60, compressor_bptt_pushes=bptt, observation_reconstruction_weight=0).eval()
         if every_frame:
             monkeypatch.setattr(policy.model.compressor, "first_slot_with_gradient", lambda n_frames, bptt_pushes: 0)
         sizes = []
@@ -479,6 +484,49 @@ def test_memory_encoder_grad_unset_resolves_per_policy_type(config_cls, override
     assert config.trains_encoder_through_memory is expected
 
 
+def test_the_memory_recipe_fills_only_what_is_unset_and_the_checkpoint_records_it(tmp_path):
+    """DP-VPWEM's unset memory options take the seed sweep's recipe (`VpwemConfig.memory_recipe`), MaIL-VPWEM's
+    the paper's; without episodic memory, without low-dim inputs or with a frozen encoder the options that
+    cannot act resolve off instead of raising; a value given explicitly always wins."""
+    policy = tiny_policy()
+    c = policy.config
+    assert (c.memory_gate, c.compressor_bptt_pushes, c.memory_fusion, c.observation_reconstruction_weight) == (
+        True, 20, "mlp", 1.0
+    )
+    assert policy.model.compressor.write_gate is not None and policy.model.reconstruction_head is not None
+    policy.save_pretrained(tmp_path)
+    saved = json.loads((tmp_path / "config.json").read_text())  # resolved values, not None: a later recipe
+    assert saved["memory_gate"] is True and saved["observation_reconstruction_weight"] == 1.0  # cannot change it
+    assert saved["compressor_bptt_pushes"] == 20 and saved["memory_fusion"] == "mlp"
+    assert VpwemPolicy.from_pretrained(tmp_path).config.memory_gate is True
+    off = tiny_policy(use_episodic_memory=False).config
+    assert (off.memory_gate, off.compressor_bptt_pushes, off.memory_fusion, off.observation_reconstruction_weight) == (
+        False, 0, "none", 0.0
+    )
+    images_only = tiny_policy(images=True, input_features={
+        "observation.images.cam": PolicyFeature(FeatureType.VISUAL, (3, 24, 24))
+    })
+    assert images_only.config.observation_reconstruction_weight == 0.0 and images_only.config.memory_gate
+    assert tiny_config(frozen_encoder_path="stage1").observation_reconstruction_weight == 0.0
+    mail = tiny_policy(policy_cls=MailVpwemPolicy).config
+    assert (mail.memory_gate, mail.compressor_bptt_pushes, mail.memory_fusion, mail.observation_reconstruction_weight) == (
+        False, 0, "none", 0.0
+    )
+    explicit = tiny_policy(memory_gate=False, compressor_bptt_pushes=3, memory_fusion="none",
+                           observation_reconstruction_weight=0.25).config
+    assert (explicit.memory_gate, explicit.compressor_bptt_pushes, explicit.memory_fusion) == (False, 3, "none")
+    assert explicit.observation_reconstruction_weight == 0.25
+
+
+def test_a_checkpoint_whose_config_predates_a_memory_option_fails_to_load_instead_of_running_random_weights(tmp_path):
+    tiny_policy(memory_fusion="none").save_pretrained(tmp_path)
+    config = json.loads((tmp_path / "config.json").read_text())
+    del config["memory_fusion"]  # as written before the option existed: it now resolves to the recipe's "mlp"
+    (tmp_path / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match="memory_fusion=none"):
+        VpwemPolicy.from_pretrained(tmp_path)
+
+
 def test_the_recall_loss_is_off_by_default_and_trains_the_compressor_when_on():
     assert not any("recall_head" in key for key in tiny_policy().state_dict())
     policy = tiny_policy(memory_recall_weight=1.0).train()
@@ -497,7 +545,7 @@ def test_the_recall_loss_is_off_by_default_and_trains_the_compressor_when_on():
 
 @pytest.mark.parametrize("through_memory", [False, True])
 def test_the_observation_reconstruction_loss_reads_back_the_states_of_every_frame_with_encoder_gradient(through_memory):
-    assert not any("reconstruction_head" in key for key in tiny_policy().state_dict())  # off by default
+    assert not any("reconstruction_head" in key for key in tiny_policy(observation_reconstruction_weight=0).state_dict())
     policy = tiny_policy(observation_reconstruction_weight=0.5, memory_encoder_grad=through_memory).eval()
     batch = train_batch(policy, batch_size=8)
     data = prepare_training_batch(batch, policy.config, policy.model.encoder.input_keys, check_finite=True)

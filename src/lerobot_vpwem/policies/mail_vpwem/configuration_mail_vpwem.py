@@ -3,8 +3,9 @@
 Everything but the denoiser (encoder, compressor, time structure, diffusion, EMA, optimiser) is shared with
 DP-VPWEM (``MemoryPolicyConfig``), ``denoiser_dropout`` (the input-embedding dropout) included; the
 transformer's own fields are not part of this config. With ``use_episodic_memory=false`` this is the plain
-MaIL baseline on the same encoder. Unset, ``memory_encoder_grad`` stays off here (``encoder_grad_by_default``):
-with memory batch-norm the encoder gradient did not lift MaIL-VPWEM's seeds on CueRecall (docs/memory_sweep.md).
+MaIL baseline on the same encoder. Unset, the memory options keep the paper's behaviour here (``memory_recipe``
+is ``PAPER_RECIPE``): with memory batch-norm the encoder gradient did not lift MaIL-VPWEM's seeds on CueRecall,
+and the gate + BPTT that carry its memory to delay 100 were not measured at delay 38 (docs/memory_sweep.md).
 """
 
 from __future__ import annotations

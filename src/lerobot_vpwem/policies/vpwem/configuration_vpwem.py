@@ -29,6 +29,22 @@ NOISE_SCHEDULERS = ("DDPM", "DDIM")
 DELTA_WINDOW_HISTORY = 128
 
 
+@dataclass(frozen=True)
+class MemoryRecipe:
+    """What the memory options left unset (None) mean for a policy type: the ones the seed sweep showed to make
+    memory use reliable for it (docs/memory_sweep.md). Every field off is the paper's behaviour (``PAPER_RECIPE``).
+    Without episodic memory they all resolve off, so ``use_episodic_memory=false`` stays the plain DP."""
+
+    encoder_grad: bool = False  # `memory_encoder_grad`
+    gate: bool = False  # `memory_gate`
+    bptt_pushes: int = 0  # `compressor_bptt_pushes`
+    fusion: str = "none"  # `memory_fusion`
+    reconstruction_weight: float = 0.0  # `observation_reconstruction_weight` (where the dataset has low-dim inputs)
+
+
+PAPER_RECIPE = MemoryRecipe()
+
+
 @dataclass
 class MemoryPolicyConfig(PreTrainedConfig):
     """Hyperparameters every VPWEM-family policy shares (not a policy type itself).
@@ -41,9 +57,9 @@ class MemoryPolicyConfig(PreTrainedConfig):
       ``n_action_steps`` future actions are executed.
     """
 
-    # What `memory_encoder_grad` left unset means for this policy type: on only where the seed sweep showed that
-    # it helps (docs/memory_sweep.md); the paper's behaviour (off) otherwise.
-    encoder_grad_by_default: ClassVar[bool] = False
+    # What the memory options left unset mean for this policy type: on only where the seed sweep showed that
+    # they help (docs/memory_sweep.md); the paper's behaviour (off) otherwise.
+    memory_recipe: ClassVar[MemoryRecipe] = PAPER_RECIPE
 
     # --- Time structure -------------------------------------------------------------------------
     n_obs_steps: int = 2  # L: working-memory window
@@ -112,8 +128,8 @@ class MemoryPolicyConfig(PreTrainedConfig):
     # Make the episodic memory a gated running state: each pass blends its output into the previous memory
     # through a learned per-feature keep gate, initialised to keep features for 2 .. max_memory_frames passes
     # (chrono initialisation), so a frame's content stays in the memory long after it left the caches
-    # (False = the paper: the memory is the last pass's output).
-    memory_gate: bool = False
+    # (False = the paper: the memory is the last pass's output). None: the policy type's `memory_recipe`.
+    memory_gate: bool | None = None
     # How the gate treats a row's first pass: write it in "full" (nothing was written before it), so the first
     # pushed frame starts as the whole memory, or "blend" it into the learned empty-memory constant like every
     # later pass (a (1 - keep) share of it; the gate as first built). Only read with `memory_gate`.
@@ -134,7 +150,8 @@ class MemoryPolicyConfig(PreTrainedConfig):
     compressor_lr_scale: float = 1.0
     # Truncated back-propagation through the last K compressor passes a training sample replays (0 = the
     # paper: only the last pass learns, so nothing teaches earlier passes to keep what matters later).
-    compressor_bptt_pushes: int = 0
+    # None: the policy type's `memory_recipe`.
+    compressor_bptt_pushes: int | None = None
     # Weight of an auxiliary recall loss (0 = the paper: none): from the episodic memory and the time stamp of
     # one frame the sample pushed (drawn at random), a small head must reconstruct that frame's embedding, so
     # the memory is trained to keep every pushed frame, not only what the current action needs.
@@ -153,15 +170,16 @@ class MemoryPolicyConfig(PreTrainedConfig):
     # a cue colour that no action during the cue depends on. True: the last compressor pass back-propagates into
     # every frame in its observation cache, and with `compressor_bptt_pushes` = K into the frames of the K
     # replayed pushes too (a cue that has left the cache); costs an encoder backward pass per such frame.
-    # None (auto, the default): `encoder_grad_by_default` of the policy type, off when the encoder is frozen
+    # None (auto, the default): the policy type's `memory_recipe`, off when the encoder is frozen
     # (`frozen_encoder_path`) or there is no episodic memory.
     memory_encoder_grad: bool | None = None
     # Weight of an auxiliary loss (0 = the paper: none) that gives back, with one linear layer, each encoded
     # frame's low-dimensional inputs (the normalised `observation.state` / `observation.environment_state`) from
     # its embedding: the window frames, and the memory frames encoded with gradient (`memory_encoder_grad`).
     # Without it nothing stops training from embedding a cue between two other cues on a line, where the denoiser
-    # reads it as their blend (nn/reconstruction.py). Needs low-dim inputs and a trained encoder.
-    observation_reconstruction_weight: float = 0.0
+    # reads it as their blend (nn/reconstruction.py). Needs low-dim inputs and a trained encoder. None: the
+    # policy type's `memory_recipe` where the dataset has low-dim inputs and the encoder trains, else 0.
+    observation_reconstruction_weight: float | None = None
 
     # --- Denoiser input ---------------------------------------------------------------------------
     denoiser_dropout: float = 0.1  # dropout of the denoiser's input token embeddings (any denoiser)
@@ -176,7 +194,8 @@ class MemoryPolicyConfig(PreTrainedConfig):
     # (the paper). "mlp": every working-memory token also gets a residual MLP of [itself, all M memory tokens],
     # so a feature that needs both at once ("the position of the cube of the remembered colour") is one MLP
     # away, as it is when the cue is part of the observation, instead of a composition across attention layers.
-    memory_fusion: str = "none"
+    # None: the policy type's `memory_recipe`.
+    memory_fusion: str | None = None
 
     # --- Past-token prediction (DP-PTP, Torne et al.) ----------------------------------------------
     # Every predicted sequence starts with the L-1 past actions a_{t-L+1}..a_{t-1}, and they are in the loss
@@ -226,6 +245,7 @@ class MemoryPolicyConfig(PreTrainedConfig):
 
     def __post_init__(self):
         super().__post_init__()
+        self._resolve_memory_recipe()
         _require(self.n_obs_steps >= 1, f"`n_obs_steps` must be >= 1, got {self.n_obs_steps}.")
         _require(
             1 <= self.n_action_steps <= self.chunk_size,
@@ -296,11 +316,11 @@ class MemoryPolicyConfig(PreTrainedConfig):
         _require(self.compressor_bptt_pushes >= 0, f"`compressor_bptt_pushes` must be >= 0, got {self.compressor_bptt_pushes}.")
         _require(self.memory_recall_weight >= 0, f"`memory_recall_weight` must be >= 0, got {self.memory_recall_weight}.")
         _require(
-            self.observation_reconstruction_weight >= 0,
+            (self.observation_reconstruction_weight or 0) >= 0,
             f"`observation_reconstruction_weight` must be >= 0, got {self.observation_reconstruction_weight}.",
         )
         _require(
-            self.observation_reconstruction_weight == 0 or self.frozen_encoder_path is None,
+            not self.observation_reconstruction_weight or self.frozen_encoder_path is None,
             "`observation_reconstruction_weight` trains the encoder, but `frozen_encoder_path` freezes it: set "
             "`observation_reconstruction_weight=0` for stage 2 (give it to stage 1).",
         )
@@ -311,6 +331,24 @@ class MemoryPolicyConfig(PreTrainedConfig):
             f"`vision_backbone` must be a torchvision ResNet, got {self.vision_backbone!r}.",
         )
         _require(0.0 < self.crop_ratio <= 1.0, f"`crop_ratio` must be in (0, 1], got {self.crop_ratio}.")
+
+    def _resolve_memory_recipe(self) -> None:
+        """Give the options that shape the model and left unset their policy type's recipe values, so a saved
+        config records the architecture that was trained, whatever a later version's recipe is. Without episodic
+        memory they resolve off; the reconstruction weight waits for the features (``validate_features``) unless
+        the encoder is frozen or there is no memory. (`memory_encoder_grad` changes the training only and
+        resolves where it is read, ``trains_encoder_through_memory``.)"""
+        recipe = self.memory_recipe if self.use_episodic_memory else PAPER_RECIPE
+        if self.memory_gate is None:
+            self.memory_gate = recipe.gate
+        if self.compressor_bptt_pushes is None:
+            self.compressor_bptt_pushes = recipe.bptt_pushes
+        if self.memory_fusion is None:
+            self.memory_fusion = recipe.fusion
+        if self.observation_reconstruction_weight is None and (
+            not self.use_episodic_memory or self.frozen_encoder_path is not None
+        ):
+            self.observation_reconstruction_weight = 0.0
 
     # --- Derived sizes ----------------------------------------------------------------------------
     @property
@@ -323,7 +361,7 @@ class MemoryPolicyConfig(PreTrainedConfig):
         """``memory_encoder_grad`` resolved: whether the loss reaches the encoder through the memory frames."""
         if self.memory_encoder_grad is not None:
             return self.memory_encoder_grad
-        return self.encoder_grad_by_default and self.use_episodic_memory and self.frozen_encoder_path is None
+        return self.memory_recipe.encoder_grad and self.use_episodic_memory and self.frozen_encoder_path is None
 
     @property
     def uses_embedding_store(self) -> bool:
@@ -398,6 +436,8 @@ class MemoryPolicyConfig(PreTrainedConfig):
                 "and `observation.image(s).*`; the dataset's input features are "
                 f"{sorted(self.input_features)}."
             )
+        if self.observation_reconstruction_weight is None:
+            self.observation_reconstruction_weight = self.memory_recipe.reconstruction_weight if low_dim else 0.0
         if self.observation_reconstruction_weight > 0 and not low_dim:
             raise ValueError(
                 "`observation_reconstruction_weight` reconstructs `observation.state` / "
@@ -430,8 +470,14 @@ class MemoryPolicyConfig(PreTrainedConfig):
 class VpwemConfig(MemoryPolicyConfig):
     """DP-VPWEM: the shared memory-policy fields plus Chi's causal transformer decoder as the denoiser."""
 
-    # CueRecall delay 38, batch-norm on: memory use on 10 of 10 training seeds with it, 9 of 10 without.
-    encoder_grad_by_default: ClassVar[bool] = True
+    # CueRecall (docs/memory_sweep.md), 3000 steps: at delay 100 the write gate (first write in full), BPTT through
+    # the last 20 pushes, memory fusion and observation reconstruction on top of batch-norm and the encoder
+    # gradient reach >= 0.90 on 9 of 10 training seeds (gate + BPTT without the last two: 0 of 4; batch-norm +
+    # encoder gradient + BPTT without the gate: at chance); at delay 38 on SEEDS_38 (the encoder gradient alone:
+    # 8 of 10).
+    memory_recipe: ClassVar[MemoryRecipe] = MemoryRecipe(
+        encoder_grad=True, gate=True, bptt_pushes=20, fusion="mlp", reconstruction_weight=1.0
+    )
 
     denoiser_layers: int = 8
     denoiser_heads: int = 4

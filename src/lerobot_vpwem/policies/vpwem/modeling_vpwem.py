@@ -224,6 +224,22 @@ class VpwemPolicy(PreTrainedPolicy):
             state_dict = self.inference_state_dict()
         return super().push_model_to_hub(cfg, peft_model=peft_model, state_dict=state_dict, dataset_meta=dataset_meta)
 
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        """Always strict. LeRobot loads weights non-strictly, so a config.json written before a memory option
+        existed (it then takes today's default, e.g. `memory_fusion`, through `memory_recipe`) would build
+        modules that the file has no weights for and run them at their random initialisation."""
+        try:
+            return super()._load_as_safetensor(model, model_file, map_location, strict=True)
+        except RuntimeError as error:
+            raise ValueError(
+                f"{model_file} does not hold the weights of the model its config.json builds, so the checkpoint was "
+                "trained with other architecture options than the config now gives (a config.json written before an "
+                "option existed takes today's default). Set the memory options to the values it was trained with, "
+                "e.g. `--policy.memory_fusion=none --policy.memory_gate=false "
+                f"--policy.observation_reconstruction_weight=0`. {error}"
+            ) from error
+
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
         """Also loads an upload of :meth:`inference_state_dict`, whose ``model.*`` weights are the EMA ones."""
         if self.ema is not None and not any(key.startswith("ema.model.") for key in state_dict):
