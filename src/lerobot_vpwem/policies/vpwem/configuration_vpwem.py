@@ -472,9 +472,8 @@ class VpwemConfig(MemoryPolicyConfig):
 
     # CueRecall (docs/memory_sweep.md), 3000 steps: at delay 100 the write gate (first write in full), BPTT through
     # the last 20 pushes, memory fusion and observation reconstruction on top of batch-norm and the encoder
-    # gradient reach >= 0.90 on 9 of 10 training seeds (gate + BPTT without the last two: 0 of 4; batch-norm +
-    # encoder gradient + BPTT without the gate: at chance); at delay 38 on SEEDS_38 (the encoder gradient alone:
-    # 8 of 10).
+    # gradient reach >= 0.90 on 9 of 10 training seeds (gate + BPTT without the last two: 0 of 4; no run without
+    # the gate above 0.32); at delay 38 on 10 of 10 (batch-norm + encoder gradient alone: 8 of 10).
     memory_recipe: ClassVar[MemoryRecipe] = MemoryRecipe(
         encoder_grad=True, gate=True, bptt_pushes=20, fusion="mlp", reconstruction_weight=1.0
     )
