@@ -146,7 +146,7 @@ VPWEM_NO_DROPOUT, VPWEM_DROPOUT_HALF = (
 )
 # CueRecall's delay-100 recipe (docs/memory_sweep.md) on top of that row: a write gate whose first pass writes in
 # full, back-propagation through the last 20 compressor passes, and a linear read-back of every encoded frame's
-# low-dim inputs (which keeps the cube positions and the cue colour apart in the encoder).
+# low-dim inputs (the cube positions and, in the cue frames, the cue colour among them).
 VPWEM_ENCODER_GRAD_GATE_RECON = Variant(
     "DP-VPWEM memory batch-norm + recall + memory fusion + encoder grad + gate (full first write) + BPTT 20 + "
     "observation reconstruction",

@@ -63,8 +63,9 @@ BUDGETS = {
     "quick": Budget(episodes=60, steps=1500, batch_size=32, seeds=SEEDS, eval_episodes=50),
 }
 MEMORY_OFF = ("--policy.use_episodic_memory=false",)
-# Batch-norm + encoder grad (DP-VPWEM's defaults before the gate recipe) + the write gate, its first pass blended into the empty-memory constant (as the gate rows were
-# first run) or written in full (the gate's default since); + BPTT through the 20 pushes before the go step.
+# Batch-norm + encoder grad (DP-VPWEM's defaults before the gate recipe) + the write gate, its first pass blended
+# into the empty-memory constant (as the gate rows were first run) or written in full (the gate's default since);
+# + BPTT through the 20 pushes before the go step.
 GATE = (*BN_ENCODER_GRAD, "--policy.memory_gate=true")
 GATE_BLEND = (*GATE, "--policy.memory_gate_first_write=blend")
 GATE_FULL = (*GATE, "--policy.memory_gate_first_write=full")
