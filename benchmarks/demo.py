@@ -6,7 +6,7 @@ policy can do no better than chance (1/3). The runner collects the expert's demo
 LeRobotDataset, trains both policies with ``lerobot-train`` (same encoder, denoiser, data, steps and seed)
 and evaluates both with ``lerobot-eval`` on fresh env seeds (10000+).
 
-    python benchmarks/demo.py                   # ~8 min on 2 CPU cores
+    python benchmarks/demo.py                   # ~16 min on 2 CPU cores beside another job
     python benchmarks/demo.py --budget full     # 4x the steps, 2x the demos
     python benchmarks/demo.py --device cuda
 
