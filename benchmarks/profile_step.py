@@ -10,6 +10,7 @@ backward, clipping, the optimiser step and the EMA update are what ``update_poli
     python benchmarks/profile_step.py --config mikasa_stock            # presets: see CONFIGS
     python benchmarks/profile_step.py --config aloha_end_to_end --steps 3
     python benchmarks/profile_step.py --in-memory --config mikasa_stock  # batches from InMemoryLeRobotDataset
+    python benchmarks/profile_step.py --config mikasa_stock --flags "--policy.compressor_bptt_pushes=20"
 
 Prints a table and writes ``--out`` (default ``outputs/profile_step``)/<config>.{json,md}.
 """
@@ -18,7 +19,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -37,6 +40,7 @@ REGIONS = (
     "vpwem.encode_window",
     "vpwem.encode_memory_frames",
     "vpwem.compressor_prefix",
+    "vpwem.compressor_bptt_pushes",
     "vpwem.compressor_last_pass",
     "vpwem.denoiser",
 )
@@ -74,9 +78,13 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=10, help="profiled steps (after 2 warm-up steps)")
     parser.add_argument("--in-memory", action="store_true")
     parser.add_argument("--out", type=Path, default=Path("outputs/profile_step"))
+    parser.add_argument("--flags", default="", help="lerobot-train flags added after the preset's (later ones win)")
+    parser.add_argument("--name", help="file stem of the outputs (default: the config, with _in_memory)")
+    parser.add_argument("--top", type=int, default=0, help="also print the N operators with most self CPU time")
     args = parser.parse_args()
     register_third_party_plugins()
     flags, batch_size = preset(args.config, args.out)
+    flags = [*flags, *shlex.split(args.flags)]
     cfg = draccus.parse(
         TrainPipelineConfig,
         args=["--policy.type=vpwem", "--policy.device=cpu", "--policy.push_to_hub=false", f"--batch_size={batch_size}",
@@ -120,8 +128,8 @@ def main() -> None:
     total = mean["data_s"] + mean["update_s"]
     order = ["data_s", *REGIONS, "backward + optimiser + EMA + rest"]
     lines = [
-        f"`python benchmarks/profile_step.py --config {args.config}{' --in-memory' if args.in_memory else ''} --steps "
-        f"{args.steps}`: batch {batch_size}, mean over {len(rows)} profiled steps (profiler overhead included); {machine()}.",
+        f"`python benchmarks/profile_step.py {shlex.join(sys.argv[1:])}`: batch {batch_size}, mean over {len(rows)} "
+        f"profiled steps (profiler overhead included); {machine()}.",
         "",
         "| part of the step | s/step | share |",
         "|---|---|---|",
@@ -130,10 +138,12 @@ def main() -> None:
     ]
     text = "\n".join(lines)
     args.out.mkdir(parents=True, exist_ok=True)
-    slug = args.config + ("_in_memory" if args.in_memory else "")
+    slug = args.name or args.config + ("_in_memory" if args.in_memory else "")
     (args.out / f"{slug}.md").write_text(text + "\n")
     (args.out / f"{slug}.json").write_text(json.dumps({"config": args.config, "flags": flags, "mean": mean, "steps": rows}, indent=1))
     print(text)
+    if args.top:  # the last profiled step's operators: what the regions above spend their time on
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=args.top))
 
 
 if __name__ == "__main__":

@@ -73,7 +73,8 @@ def test_cached_tensors_are_detached_and_only_last_pass_has_gradient():
     compressor = make_compressor().train()
     frames = torch.randn(2, 5, DIM, requires_grad=True)
     state, _ = unroll(compressor, frames)
-    assert not state.obs_cache.requires_grad and not state.summaries.requires_grad
+    for field in ("obs_cache", "summaries", "frame_kv", "summary_kv"):
+        assert not getattr(state, field).requires_grad, field
     valid = torch.ones(2, 5, dtype=torch.bool)
     memory = compressor(frames.detach(), torch.arange(5).expand(2, -1), valid)  # as the policy encodes them
     memory.sum().backward()
@@ -267,6 +268,57 @@ def test_frames_with_a_gradient_keep_it_in_the_last_pass_cache_only():
     memory.square().sum().backward()
     reached = trained.grad.abs().sum(dim=-1) > 0  # (B, K)
     assert reached.tolist() == [[False, False, True, True, True, True], [False, False, False, True, True, True]]
+
+
+def test_cached_projections_are_the_caches_projected_by_the_weights_that_pushed_them():
+    compressor = make_compressor(carry=True)
+    state, _ = unroll(compressor, torch.randn(2, CACHE + 3, DIM))
+    fresh = compressor.reproject(state)
+    torch.testing.assert_close(state.frame_kv, fresh.frame_kv)
+    torch.testing.assert_close(state.summary_kv, fresh.summary_kv)
+
+
+def test_bptt_through_cached_projections_gives_the_gradient_of_projecting_every_entry_in_every_pass():
+    """The training forward projects each cached entry once; the reference below re-projects every cache at
+    every pass (as a pass over raw caches does), the prefix without gradient. Same memory, same gradients to
+    the weights and frames."""
+    from dataclasses import replace
+
+    compressor = make_compressor(carry=True, gate_timescale=20, full_first_write=True)
+    torch.nn.init.normal_(compressor.write_gate.weight, std=0.3)
+    frames, timesteps = torch.randn(2, 2 * CACHE, DIM), torch.arange(2 * CACHE).expand(2, -1)
+    valid = torch.ones(2, 2 * CACHE, dtype=torch.bool)
+    valid[1, :3] = False
+    bptt = 3  # pushes 0-3 are the prefix, 4-6 back-propagated, 7 the last pass
+    gradients = []
+    for reference in (False, True):
+        compressor.zero_grad()
+        trained = frames.clone().requires_grad_(True)
+        if reference:
+            state = compressor.empty_state(2)
+            for k in range(frames.shape[1]):
+                with torch.set_grad_enabled(k >= frames.shape[1] - 1 - bptt):  # the prefix: as forward replays it
+                    stamped = compressor.stamp(trained[:, k], timesteps[:, k])
+                    obs_cache, obs_valid = fifo_append(state.obs_cache, state.obs_valid, stamped, valid[:, k])
+                    cached, memory = compressor.compress(
+                        obs_cache, obs_valid, state.summaries, state.summary_valid, state.memory
+                    )
+                    summaries, summary_valid = fifo_append(
+                        state.summaries, state.summary_valid, cached, valid[:, k], slot_dim=2
+                    )
+                    memory = torch.where(valid[:, k, None, None], memory, state.memory)
+                    state = replace(state, obs_cache=obs_cache, obs_valid=obs_valid, summaries=summaries,
+                                    summary_valid=summary_valid, memory=memory)
+            memory = state.memory
+        else:
+            memory = compressor(trained, timesteps, valid, bptt_pushes=bptt)
+        memory.square().sum().backward()
+        gradients.append((memory.detach(), trained.grad, {n: p.grad for n, p in compressor.named_parameters()}))
+    (memory, frame_grad, weight_grads), (expected, expected_frame_grad, expected_weight_grads) = gradients
+    torch.testing.assert_close(memory, expected)
+    torch.testing.assert_close(frame_grad, expected_frame_grad)
+    for name, grad in expected_weight_grads.items():
+        torch.testing.assert_close(weight_grads[name], grad, msg=name)
 
 
 def test_bptt_pushes_carry_the_frames_gradient_through_the_recurrence():

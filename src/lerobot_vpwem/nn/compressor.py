@@ -22,6 +22,12 @@ before the compressor has learned to keep it. With ``full_first_write`` a row's 
 in full instead of blending it into the empty-memory constant (nothing was written before it), so the first
 frame pushed (where a cue usually is) starts as the whole memory rather than the 1 - k share of it.
 
+Every cached entry is projected once, when it is cached, to the attention keys and values each block reads it
+with (``CompressorState.frame_kv`` / ``summary_kv``): a pass projects only what is new to it (the pushed frame,
+its queries and the entries it caches), not the S frames and S*M summaries it attends over, which made the
+per-push cost grow with the caches. A training forward re-projects the caches with graph before the passes
+that learn, so the weights receive exactly the gradient of projecting every entry in every pass.
+
 Cached tensors are detached: history reaches the present only through cached embeddings, not through
 back-propagation in time, unless training asks for truncated back-propagation through the last K replayed
 pushes (``forward(..., bptt_pushes=K)``), which is the only way a loss at the go step can teach earlier passes
@@ -32,7 +38,7 @@ memory unchanged.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F  # noqa: N812
@@ -43,13 +49,18 @@ from torch.profiler import record_function
 
 @dataclass(frozen=True)
 class CompressorState:
-    """Per-row compressor caches. Cache slots are ordered oldest -> newest; invalid slots are masked."""
+    """Per-row compressor caches. Cache slots are ordered oldest -> newest; invalid slots are masked.
+
+    ``frame_kv`` and ``summary_kv`` are what each block's attention reads the cached entries as, projected by the
+    weights that pushed them: a state belongs to the compressor (and weights) that built it."""
 
     obs_cache: Tensor  # (B, S, D) time-stamped frame embeddings
     obs_valid: Tensor  # (B, S) bool
     summaries: Tensor  # (N, B, S, M, D) per-block summary caches
     summary_valid: Tensor  # (B, S) bool; all blocks are pushed together, so one mask serves them all
     memory: Tensor  # (B, M, D) episodic memory after the latest push
+    frame_kv: Tensor  # (N, B, S, 2D) block n's cross-attention keys | values of each cached frame
+    summary_kv: Tensor  # (N, B, S, M, 2D) block n's self-attention keys | values of its summary cache
 
 
 def fifo_append(cache: Tensor, valid: Tensor, entry: Tensor, mask: Tensor, slot_dim: int = 1) -> tuple[Tensor, Tensor]:
@@ -65,16 +76,23 @@ def fifo_append(cache: Tensor, valid: Tensor, entry: Tensor, mask: Tensor, slot_
     return torch.where(row_mask, shifted, cache), torch.where(mask[:, None], new_valid, valid)
 
 
-def attend(attn: nn.MultiheadAttention, query: Tensor, keys: Tensor, key_padding_mask: Tensor, dropout: bool) -> Tensor:
-    """``attn(query, keys, keys)`` for batch-first tensors with its attention dropout switched by ``dropout``,
-    not by the module's train / eval mode. query (B, Q, D), keys (B, K, D), key_padding_mask (B, K) True = skip."""
-    out, _ = F.multi_head_attention_forward(
-        query.transpose(0, 1), keys.transpose(0, 1), keys.transpose(0, 1), attn.embed_dim, attn.num_heads,
-        attn.in_proj_weight, attn.in_proj_bias, attn.bias_k, attn.bias_v, attn.add_zero_attn, attn.dropout,
-        attn.out_proj.weight, attn.out_proj.bias, training=dropout, key_padding_mask=key_padding_mask,
-        need_weights=False,
-    )
-    return out.transpose(0, 1)
+def project_kv(attn: nn.MultiheadAttention, keys: Tensor) -> Tensor:
+    """``attn``'s key and value projections of ``keys`` (..., D), concatenated: (..., 2D)."""
+    dim = attn.embed_dim
+    return F.linear(keys, attn.in_proj_weight[dim:], attn.in_proj_bias[dim:])
+
+
+def attend(attn: nn.MultiheadAttention, query: Tensor, kv: Tensor, valid: Tensor, dropout: bool) -> Tensor:
+    """``attn(query, keys, keys)`` for keys already projected (``kv = project_kv(attn, keys)``), with its
+    attention dropout switched by ``dropout``, not by the module's train / eval mode. query (B, Q, D),
+    kv (B, K, 2D), valid (B, K) True = attend. Returns (B, Q, D)."""
+    dim, heads = attn.embed_dim, attn.num_heads
+    q = F.linear(query, attn.in_proj_weight[:dim], attn.in_proj_bias[:dim]).unflatten(-1, (heads, -1)).transpose(1, 2)
+    k, v = (part.unflatten(-1, (heads, -1)).transpose(1, 2) for part in kv.chunk(2, dim=-1))  # (B, H, K, D/H)
+    out = F.scaled_dot_product_attention(
+        q, k, v, attn_mask=valid[:, None, None, :], dropout_p=attn.dropout if dropout else 0.0
+    )  # (B, H, Q, D/H)
+    return attn.out_proj(out.transpose(1, 2).flatten(2))
 
 
 class CompressorBlock(nn.Module):
@@ -91,31 +109,40 @@ class CompressorBlock(nn.Module):
         self.ffn_in = nn.Linear(dim, 4 * dim)
         self.ffn_out = nn.Linear(4 * dim, dim)
 
+    def summary_kv(self, summaries: Tensor) -> Tensor:
+        """Self-attention keys | values of summary-cache entries (..., D) -> (..., 2D)."""
+        return project_kv(self.self_attn, self.self_norm(summaries))
+
+    def frame_kv(self, frames: Tensor) -> Tensor:
+        """Cross-attention keys | values of projected frames (..., D) -> (..., 2D)."""
+        return project_kv(self.cross_attn, frames)
+
     def forward(
         self,
         queries: Tensor,
-        summaries: Tensor,
+        summary_kv: Tensor,
         summary_valid: Tensor,
-        frames: Tensor,
+        frame_kv: Tensor,
         frames_valid: Tensor,
         dropout: bool,
     ) -> Tensor:
-        """queries (B, M, D); summaries (B, S, M, D); summary_valid (B, S); frames (B, S, D) already
-        projected; frames_valid (B, S); ``dropout`` on for a training pass only. Returns the output (B, M, D)."""
-        batch, slots, n_tokens, dim = summaries.shape
-        keys = torch.cat([summaries.reshape(batch, slots * n_tokens, dim), queries], dim=1)  # (B, S*M + M, D)
-        keys_valid = torch.cat(
+        """queries (B, M, D); summary_kv (B, S, M, 2D) this block's projected summary cache; summary_valid (B, S);
+        frame_kv (B, S, 2D) its projected observation cache; frames_valid (B, S); ``dropout`` on for a training
+        pass only. Returns the output (B, M, D)."""
+        batch, _, n_tokens, _ = summary_kv.shape
+        normed = self.self_norm(queries)
+        kv = torch.cat([summary_kv.flatten(1, 2), project_kv(self.self_attn, normed)], dim=1)  # (B, S*M + M, 2D)
+        kv_valid = torch.cat(
             [summary_valid.repeat_interleave(n_tokens, dim=1), summary_valid.new_ones(batch, n_tokens)], dim=1
         )
-        keys = self.self_norm(keys)
-        x = queries + attend(self.self_attn, keys[:, -n_tokens:], keys, ~keys_valid, dropout)
+        x = queries + attend(self.self_attn, normed, kv, kv_valid, dropout)
 
         # A row whose observation cache is still empty gets no cross-attention update. One slot is unmasked
         # for it so that softmax stays finite (an all-masked row would give NaN forward *and* backward).
         has_frames = frames_valid.any(dim=1)  # (B,)
         safe_valid = frames_valid.clone()
         safe_valid[:, -1] |= ~has_frames
-        cross = attend(self.cross_attn, self.cross_norm(x), frames, ~safe_valid, dropout)
+        cross = attend(self.cross_attn, self.cross_norm(x), frame_kv, safe_valid, dropout)
         x = x + cross * has_frames[:, None, None].to(cross.dtype)
         hidden = F.dropout(F.gelu(self.ffn_in(self.ffn_norm(x))), self.dropout, dropout)  # (B, M, 4D)
         return x + F.dropout(self.ffn_out(hidden), self.dropout, dropout)
@@ -156,14 +183,31 @@ class ContextualMemoryCompressor(nn.Module):
 
     # --- state handling -------------------------------------------------------------------------------
     def empty_state(self, batch_size: int) -> CompressorState:
-        """Caches with no entry; the memory is the compressor's output over empty caches (a learned constant)."""
-        ref = self.queries
+        """Caches with no entry; the memory is the compressor's output over empty caches (a learned constant,
+        computed once and shared by the rows)."""
+        ref, n_blocks = self.queries, len(self.blocks)
         obs_cache = ref.new_zeros(batch_size, self.cache_size, self.dim)
         obs_valid = torch.zeros(batch_size, self.cache_size, dtype=torch.bool, device=ref.device)
-        summaries = ref.new_zeros(len(self.blocks), batch_size, self.cache_size, self.n_tokens, self.dim)
+        summaries = ref.new_zeros(n_blocks, batch_size, self.cache_size, self.n_tokens, self.dim)
         summary_valid = obs_valid.clone()
-        _, memory = self.compress(obs_cache, obs_valid, summaries, summary_valid, previous=None)
-        return CompressorState(obs_cache, obs_valid, summaries, summary_valid, memory)
+        frame_kv = ref.new_zeros(n_blocks, batch_size, self.cache_size, 2 * self.dim)  # all masked
+        summary_kv = ref.new_zeros(n_blocks, batch_size, self.cache_size, self.n_tokens, 2 * self.dim)
+        _, memory = self._pass(frame_kv[:, :1], obs_valid[:1], summaries[:, :1], summary_kv[:, :1], summary_valid[:1])
+        memory = memory.expand(batch_size, -1, -1)
+        return CompressorState(obs_cache, obs_valid, summaries, summary_valid, memory, frame_kv, summary_kv)
+
+    def frame_kv(self, stamped: Tensor) -> Tensor:
+        """Every block's cross-attention keys | values of stamped frames (B, ..., D) -> (N, B, ..., 2D)."""
+        frames = self.frame_norm(self.frame_proj(stamped))
+        return torch.stack([block.frame_kv(frames) for block in self.blocks])
+
+    def summary_kv(self, summaries: Tensor) -> Tensor:
+        """Each block's self-attention keys | values of its summary entries (N, B, ..., M, D) -> (N, B, ..., M, 2D)."""
+        return torch.stack([block.summary_kv(entries) for block, entries in zip(self.blocks, summaries, strict=True)])
+
+    def reproject(self, state: CompressorState) -> CompressorState:
+        """``state`` with its keys and values projected afresh from its caches (with graph, when grad is on)."""
+        return replace(state, frame_kv=self.frame_kv(state.obs_cache), summary_kv=self.summary_kv(state.summaries))
 
     def stamp(self, frames: Tensor, timesteps: Tensor) -> Tensor:
         """f_tau = LN(o_tau) + PE(tau), with a float sinusoidal PE (an integer-dtype PE collapses to 2 live dims).
@@ -180,16 +224,23 @@ class ContextualMemoryCompressor(nn.Module):
         """Push one frame per row. frames (B, D) working-memory embeddings leaving the window; timesteps (B,)
         their episode frame index; mask (B,) bool selects the rows that push. ``keep_graph`` (training only)
         caches the blocks' outputs and the pushed frame without detaching them, so a later loss reaches this
-        pass's weights and, when ``frames`` require grad, the encoder that produced them."""
+        pass's weights and, when ``frames`` require grad, the encoder that produced them. The pass reads the
+        older entries through the state's projections (no graph to the weights unless :meth:`reproject` gave
+        them one)."""
         stamped = self.stamp(frames, timesteps)
-        obs_cache, obs_valid = fifo_append(
-            state.obs_cache, state.obs_valid, stamped if keep_graph else stamped.detach(), mask
+        stamped = stamped if keep_graph else stamped.detach()
+        obs_cache, obs_valid = fifo_append(state.obs_cache, state.obs_valid, stamped, mask)
+        frame_kv, _ = fifo_append(state.frame_kv, state.obs_valid, self.frame_kv(stamped), mask, slot_dim=2)
+        cached, memory = self._pass(
+            frame_kv, obs_valid, state.summaries, state.summary_kv, state.summary_valid, state.memory
         )
-        cached, memory = self.compress(obs_cache, obs_valid, state.summaries, state.summary_valid, state.memory)
-        cached = cached if keep_graph else cached.detach()
+        cached_kv = self.summary_kv(cached)  # (N, B, M, 2D)
+        if not keep_graph:
+            frame_kv, cached, cached_kv = frame_kv.detach(), cached.detach(), cached_kv.detach()
         summaries, summary_valid = fifo_append(state.summaries, state.summary_valid, cached, mask, slot_dim=2)
+        summary_kv, _ = fifo_append(state.summary_kv, state.summary_valid, cached_kv, mask, slot_dim=2)
         memory = torch.where(mask[:, None, None], memory, state.memory)
-        return CompressorState(obs_cache, obs_valid, summaries, summary_valid, memory)
+        return CompressorState(obs_cache, obs_valid, summaries, summary_valid, memory, frame_kv, summary_kv)
 
     def forward(self, frames: Tensor, timesteps: Tensor, valid: Tensor, bptt_pushes: int = 0) -> Tensor:
         """Episodic memory after pushing a sequence of frames (training path).
@@ -214,6 +265,8 @@ class ContextualMemoryCompressor(nn.Module):
             for k in range(first, split):  # leading slots that no row uses change nothing: skip
                 state = self.push(state, frames[:, k], timesteps[:, k], valid[:, k])
         with record_function("vpwem.compressor_bptt_pushes"):
+            if split < n_frames - 1:  # the passes that learn read the prefix's entries through their projections
+                state = self.reproject(state)
             for k in range(split, n_frames - 1):
                 state = self.push(state, frames[:, k], timesteps[:, k], valid[:, k], keep_graph=True)
         with record_function("vpwem.compressor_last_pass"):
@@ -253,17 +306,33 @@ class ContextualMemoryCompressor(nn.Module):
         previous: Tensor | None = None,
         dropout: bool = False,
     ) -> tuple[Tensor, Tensor]:
-        """One pass through the blocks (``dropout`` only in a training pass); ``previous`` (B, M, D) is the memory
-        before this pass (None for the empty state), which the write gate blends in. Returns (entries to cache
-        per block (N, B, M, D), memory (B, M, D))."""
-        batch = obs_cache.shape[0]
-        frames = self.frame_norm(self.frame_proj(obs_cache))  # (B, S, D)
+        """One pass through the blocks over raw caches (projected here: the training forward's last pass, whose
+        loss reaches every cached entry's projection); ``dropout`` only in a training pass; ``previous``
+        (B, M, D) is the memory before this pass (None for the empty state), which the write gate blends in.
+        Returns (entries to cache per block (N, B, M, D), memory (B, M, D))."""
+        return self._pass(
+            self.frame_kv(obs_cache), obs_valid, summaries, self.summary_kv(summaries), summary_valid, previous, dropout
+        )
+
+    def _pass(
+        self,
+        frame_kv: Tensor,
+        obs_valid: Tensor,
+        summaries: Tensor,
+        summary_kv: Tensor,
+        summary_valid: Tensor,
+        previous: Tensor | None = None,
+        dropout: bool = False,
+    ) -> tuple[Tensor, Tensor]:
+        """:meth:`compress` over projected caches: frame_kv (N, B, S, 2D), summary_kv (N, B, S, M, 2D); the raw
+        ``summaries`` (N, B, S, M, D) only give the carried previous output."""
+        batch = obs_valid.shape[0]
         x = self.queries.unsqueeze(0).expand(batch, -1, -1)  # (B, M, D)
         if self.carry_norm is not None:  # the last block's output in the latest pass; nothing before the first push
             x = x + self.carry_norm(summaries[-1, :, -1]) * summary_valid[:, -1, None, None].to(x.dtype)
         cached = []
-        for block, block_summaries in zip(self.blocks, summaries, strict=True):
-            out = block(x, block_summaries, summary_valid, frames, obs_valid, dropout)
+        for block, block_summary_kv, block_frame_kv in zip(self.blocks, summary_kv, frame_kv, strict=True):
+            out = block(x, block_summary_kv, summary_valid, block_frame_kv, obs_valid, dropout)
             cached.append(out if self.cache_mode == "output" else x)
             x = out
         memory = self.out_proj(self.out_norm(x))
