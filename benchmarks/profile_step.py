@@ -12,7 +12,7 @@ backward, clipping, the optimiser step and the EMA update are what ``update_poli
     python benchmarks/profile_step.py --in-memory --config mikasa_stock  # batches from InMemoryLeRobotDataset
     python benchmarks/profile_step.py --config mikasa_stock --flags "--policy.compressor_bptt_pushes=20"
 
-Prints a table and writes ``--out`` (default ``outputs/profile_step``)/<config>.{json,md}.
+Prints a table and writes ``--out`` (default ``outputs/profile_step``)/<``--name``, default the config>.{json,md}.
 """
 
 from __future__ import annotations
