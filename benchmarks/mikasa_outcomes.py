@@ -16,8 +16,13 @@ whose direction (in the table plane, from where the end-effector was when the cu
 its displacement ``HEADING_STEPS`` steps later. A wrong first heading is a wrong decision at the frame where
 the memory must be read; a right heading that ends elsewhere is a later drift.
 
-``--n-action-steps`` replans at another rate than the checkpoint's and ``--memory-guidance-scale`` guides the
-denoiser by the memory (inference-only settings), so one checkpoint can be compared both ways.
+``--n-action-steps`` replans at another rate than the checkpoint's, ``--memory-guidance-scale`` guides the
+denoiser by the memory and ``--noise-scheduler-type`` / ``--num-inference-steps`` sample actions another way
+(e.g. deterministic DDIM in 10 steps: the training noise schedule is the same): inference-only settings, so one
+checkpoint can be compared both ways. Each episode also records when the cubes appeared and whether the arm was
+at rest at the end (an arm that ran out of time or one that settled off target), where the end-effector
+and the cubes were at the end, and the ``shortfall``: how far short of the cued cube the arm stopped along
+its way there (negative: it overshot).
 
     python benchmarks/mikasa_outcomes.py --policy-path outputs/.../pretrained_model --task stock_cue_visible
 
@@ -48,6 +53,8 @@ HEADINGS = ("cued cube", "wrong cube", "none")  # the cube the arm first heads f
 EARLY_MOVE = 0.5  # |action| above this before the cubes appear counts as a move
 HEADING_STEPS = 3  # steps after the cubes appear at which the heading is read (the expert arrives within ~12)
 HEADING_MIN_MOVE = 0.01  # m; a smaller displacement has no heading
+# Settings that change how a checkpoint acts, not what it learned: each can be overridden here.
+INFERENCE_SETTINGS = ("n_action_steps", "memory_guidance_scale", "noise_scheduler_type", "num_inference_steps")
 
 
 def first_heading(start: np.ndarray, now: np.ndarray, cubes: np.ndarray) -> int | None:
@@ -62,6 +69,14 @@ def first_heading(start: np.ndarray, now: np.ndarray, cubes: np.ndarray) -> int 
     to_cubes = cubes[:, :2] - start[:2]  # (n_cubes, 2)
     cosine = to_cubes @ moved / (np.linalg.norm(to_cubes, axis=1) * np.linalg.norm(moved) + 1e-9)
     return int(np.argmax(cosine))
+
+
+def shortfall(start: np.ndarray, end: np.ndarray, cube: np.ndarray) -> float:
+    """How far short of ``cube`` the end-effector stopped on its way from ``start`` (all (3,), metres): the
+    table-plane offset end - cube projected on the direction from the cube back to the start; positive = it
+    stopped between where it set off and the cube, negative = it overshot."""
+    back = (start - cube)[:2]
+    return float((end - cube)[:2] @ back / (np.linalg.norm(back) + 1e-9))
 
 
 def outcome(final_distances: np.ndarray, target: int, info: dict) -> str:
@@ -103,6 +118,13 @@ def rollout(policy, preprocessor, postprocessor, env: MikasaRememberColor, seed:
         "distance_to_cued_cube": round(float(distances[env.target_index]), 4),
         "moved_before_cubes_appeared": moved_early,
         "first_heading": "none" if heading is None else "cued cube" if heading == env.target_index else "wrong cube",
+        "cubes_appeared_at_step": env.manipulation_start,
+        "shortfall": None if start is None else round(
+            shortfall(start, env.tcp_position, env.cube_positions()[env.target_index]), 4),
+        "at_rest_at_end": bool(info["at_rest"]),
+        "final_tcp_position": np.round(env.tcp_position, 4).tolist(),
+        "cube_positions": np.round(env.cube_positions(), 4).tolist(),  # (n_cubes, 3), the cued one at cued_cube
+        "cued_cube": int(env.target_index),
     }
 
 
@@ -116,17 +138,25 @@ def summarise(episodes: list[dict]) -> dict:
             name: {heading: headings[name, heading] / len(episodes) for heading in HEADINGS} for name in OUTCOMES
         },
         "moved_before_cubes_appeared": sum(e["moved_before_cubes_appeared"] for e in episodes) / len(episodes),
+        "mean_shortfall": {name: _mean([e["shortfall"] for e in episodes if e["outcome"] == name]) for name in OUTCOMES},
     }
+
+
+def _mean(values: list[float | None]) -> float | None:
+    values = [v for v in values if v is not None]
+    return round(float(np.mean(values)), 4) if values else None
 
 
 def table(summary: dict) -> str:
     """One row per outcome; the heading columns split its fraction by the cube the arm first headed for."""
-    lines = ["| outcome | fraction of episodes | " + " | ".join(f"first headed for: {h}" for h in HEADINGS) + " |",
-             "|---|---|" + "---|" * len(HEADINGS)]
+    lines = ["| outcome | fraction of episodes | " + " | ".join(f"first headed for: {h}" for h in HEADINGS)
+             + " | mean shortfall (cm) |", "|---|---|" + "---|" * (len(HEADINGS) + 1)]
     for name, rate in summary["rates"].items():
         split = " | ".join(f"{summary['first_heading'][name][h]:.2f}" for h in HEADINGS)
-        lines.append(f"| {name} | {rate:.2f} | {split} |")
-    lines.append(f"| (moved before the cubes appeared) | {summary['moved_before_cubes_appeared']:.2f} |" + " |" * len(HEADINGS))
+        short = summary["mean_shortfall"][name]
+        lines.append(f"| {name} | {rate:.2f} | {split} | {'' if short is None else f'{100 * short:.1f}'} |")
+    lines.append(f"| (moved before the cubes appeared) | {summary['moved_before_cubes_appeared']:.2f} |"
+                 + " |" * (len(HEADINGS) + 1))
     return "\n".join(lines) + f"\n\n{summary['episodes']} episodes\n"
 
 
@@ -139,6 +169,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--n-action-steps", type=int, default=None, help="replan every this many steps (default: saved)")
     parser.add_argument("--memory-guidance-scale", type=float, default=None,
                         help="classifier-free guidance on the episodic memory (default: saved)")
+    parser.add_argument("--noise-scheduler-type", choices=("DDPM", "DDIM"), default=None,
+                        help="the sampler of the actions (default: saved; the training noise schedule is shared)")
+    parser.add_argument("--num-inference-steps", type=int, default=None, help="denoising steps (default: saved)")
     parser.add_argument("--out", type=Path, default=Path("outputs/mikasa_outcomes"))
     args = parser.parse_args(argv)
     task = TASKS[args.task]
@@ -146,8 +179,8 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"--task {args.task} is a camera task; this tool rolls out state-mode tasks only.")
     overrides = {
         name: value
-        for name, value in (("n_action_steps", args.n_action_steps), ("memory_guidance_scale", args.memory_guidance_scale))
-        if value is not None
+        for name in INFERENCE_SETTINGS
+        if (value := getattr(args, name)) is not None
     }
     policy, preprocessor, postprocessor = load_policy(args.policy_path, **overrides)
     env = MikasaRememberColor(render_mode=None, **task.env)
@@ -158,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
         env.close()
     summary = summarise(episodes)
     setup = {"policy_path": str(args.policy_path), "task": args.task, "env": task.env, "seed": args.seed,
-             "n_action_steps": policy.config.n_action_steps, "memory_guidance_scale": policy.config.memory_guidance_scale}
+             **{name: getattr(policy.config, name) for name in INFERENCE_SETTINGS}}
     report = table(summary)
     print(report)
     args.out.mkdir(parents=True, exist_ok=True)

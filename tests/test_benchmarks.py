@@ -553,8 +553,15 @@ def test_first_heading_is_the_cube_the_end_effector_moves_toward_in_the_table_pl
     assert mikasa_outcomes.first_heading(start, np.array([0.005, 0.0, 0.0]), cubes) is None  # only went down
 
 
+def test_shortfall_is_the_distance_left_along_the_way_to_the_cube():
+    start, cube = np.array([0.0, 0.0, 0.1]), np.array([0.0, 0.3, 0.02])
+    assert mikasa_outcomes.shortfall(start, np.array([0.0, 0.25, 0.05]), cube) == pytest.approx(0.05)
+    assert mikasa_outcomes.shortfall(start, np.array([0.02, 0.32, 0.05]), cube) == pytest.approx(-0.02)  # overshot
+    assert mikasa_outcomes.shortfall(start, np.array([0.04, 0.3, 0.05]), cube) == pytest.approx(0.0)  # beside it
+
+
 @pytest.mark.skipif(mikasa_skip_reason() is not None, reason=str(mikasa_skip_reason()))
-def test_mikasa_outcomes_rolls_a_saved_checkpoint_and_overrides_its_replanning(tmp_path):
+def test_mikasa_outcomes_rolls_a_saved_checkpoint_and_overrides_its_inference_settings(tmp_path):
     shapes = {"observation.state": (25,), "observation.environment_state": (15,), "action": (4,)}  # cue visible
     config = tiny_config(
         input_features={
@@ -569,10 +576,17 @@ def test_mikasa_outcomes_rolls_a_saved_checkpoint_and_overrides_its_replanning(t
         part.save_pretrained(tmp_path / "model")
     out = tmp_path / "outcomes"
     args = ["--policy-path", str(tmp_path / "model"), "--task", "stock_cue_visible", "--episodes", "2",
-            "--n-action-steps", "1", "--out", str(out)]
+            "--n-action-steps", "1", "--noise-scheduler-type", "DDIM", "--num-inference-steps", "5", "--out", str(out)]
     assert mikasa_outcomes.main(args) == 0
     result = json.loads((out / "outcomes.json").read_text())
     assert result["setup"]["n_action_steps"] == 1  # the override, not the saved 4
+    assert (result["setup"]["noise_scheduler_type"], result["setup"]["num_inference_steps"]) == ("DDIM", 5)
+    for episode in result["per_episode"]:
+        assert 1 <= episode["cubes_appeared_at_step"] < 25 and isinstance(episode["at_rest_at_end"], bool)
+        assert isinstance(episode["shortfall"], float)
+        cubes, tcp = np.array(episode["cube_positions"]), np.array(episode["final_tcp_position"])
+        assert cubes.shape == (3, 3) and episode["cued_cube"] in range(3)
+        assert np.linalg.norm(cubes[episode["cued_cube"]] - tcp) == pytest.approx(episode["distance_to_cued_cube"], abs=2e-4)
     assert [e["seed"] for e in result["per_episode"]] == [10_000, 10_001]
     assert sum(result["rates"].values()) == pytest.approx(1.0)
     assert all(e["outcome"] in mikasa_outcomes.OUTCOMES for e in result["per_episode"])
