@@ -29,6 +29,7 @@ success.png (per task) and delay.png (success vs delay). Reruns skip finished ru
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import runner
@@ -184,15 +185,15 @@ def delay_plot(summary: list[dict], path: Path) -> None:
         )
         if points:
             x, y, err = zip(*points, strict=True)
-            ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=variant.name)
+            label = "\n".join(textwrap.wrap(variant.name, 60))  # the fix rows' names are long
+            ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=label)
     ax.axhline(1 / 3, ls="--", c="k", lw=0.8, label="chance")
     ax.set_xscale("log")
     ax.set_xlabel("cue-to-choice delay (steps)")
     ax.set_ylabel("success rate")
     ax.set_ylim(0, 1)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.2))  # below the axes, not over them
+    fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
 
 
