@@ -94,7 +94,7 @@ def outcome(final_distances: np.ndarray, target: int, info: dict) -> str:
 
 @torch.no_grad()
 def rollout(policy, preprocessor, postprocessor, env: MikasaRememberColor, seed: int) -> dict:
-    """One episode; returns its outcome, the final distance to the cued cube and whether it moved early."""
+    """One episode; returns its outcome, how and when the arm moved and where it and the cubes ended."""
     obs, _ = env.reset(seed=seed)
     policy.reset()
     moved_early = False
@@ -111,7 +111,8 @@ def rollout(policy, preprocessor, postprocessor, env: MikasaRememberColor, seed:
         obs, _, terminated, truncated, info = env.step(action)
         if terminated or truncated:
             break
-    distances = np.linalg.norm(env.cube_positions() - env.tcp_position, axis=1)  # (n_cubes,)
+    cubes, tcp = env.cube_positions(), env.tcp_position  # (n_cubes, 3), (3,) at the last step
+    distances = np.linalg.norm(cubes - tcp, axis=1)  # (n_cubes,)
     return {
         "seed": seed,
         "outcome": outcome(distances, env.target_index, info),
@@ -119,11 +120,10 @@ def rollout(policy, preprocessor, postprocessor, env: MikasaRememberColor, seed:
         "moved_before_cubes_appeared": moved_early,
         "first_heading": "none" if heading is None else "cued cube" if heading == env.target_index else "wrong cube",
         "cubes_appeared_at_step": env.manipulation_start,
-        "shortfall": None if start is None else round(
-            shortfall(start, env.tcp_position, env.cube_positions()[env.target_index]), 4),
+        "shortfall": None if start is None else round(shortfall(start, tcp, cubes[env.target_index]), 4),
         "at_rest_at_end": bool(info["at_rest"]),
-        "final_tcp_position": np.round(env.tcp_position, 4).tolist(),
-        "cube_positions": np.round(env.cube_positions(), 4).tolist(),  # (n_cubes, 3), the cued one at cued_cube
+        "final_tcp_position": np.round(tcp, 4).tolist(),
+        "cube_positions": np.round(cubes, 4).tolist(),  # the cued one at cued_cube
         "cued_cube": int(env.target_index),
     }
 
