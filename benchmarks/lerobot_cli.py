@@ -26,15 +26,18 @@ EVAL_SEED = 10_000  # evaluation env seeds start here; demos use seeds from 0, s
 _PROGRESS = re.compile(rb"\| *(\d+)/(\d+) \[")
 
 
-def run_logged(command: list[str], log: Path, label: str | None = None, cwd: Path | None = None) -> float:
-    """Run ``command`` (in ``cwd``) with its output in ``log``; returns the wall-clock seconds. With ``label``, a
-    progress line follows the last tqdm counter the command prints (its steps or eval batches)."""
+def run_logged(
+    command: list[str], log: Path, label: str | None = None, cwd: Path | None = None, append: bool = False
+) -> float:
+    """Run ``command`` (in ``cwd``) with its output in ``log`` (after what it holds, with ``append``); returns the
+    wall-clock seconds. With ``label``, a progress line follows the last tqdm counter the command prints (its
+    steps or eval batches)."""
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
     log.parent.mkdir(parents=True, exist_ok=True)
     start = time.time()
     bar = tqdm(desc=label, disable=label is None, leave=False, dynamic_ncols=True)
     with (
-        log.open("wb") as handle,
+        log.open("ab" if append else "wb") as handle,
         subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, cwd=cwd) as process,
     ):
         while chunk := process.stdout.read1(65536):
@@ -64,15 +67,21 @@ def lerobot_train(
     device: str = "cpu",
     label: str | None = None,
     reuse_finished: bool = False,
+    save_freq: int | None = None,
 ) -> tuple[Path, float]:
     """Train one policy on a local dataset with ``entry_point`` (``lerobot-train`` or ``lerobot-vpwem-train``,
     which takes the same flags). Returns (final pretrained_model dir, seconds); the log is ``out``.log.
 
     A finished training leaves ``out``.done.json with its command and seconds. With ``reuse_finished``, a call
     with the same command whose checkpoint is still there returns that checkpoint and its recorded seconds
-    instead of training again (a benchmark stopped during evaluation resumes at the evaluation)."""
+    instead of training again (a benchmark stopped during evaluation resumes at the evaluation), and a call
+    that finds the same command's *unfinished* training (``out``.started.json) resumes it from its last
+    checkpoint with LeRobot's ``--resume=true``, so a benchmark stopped mid-training (a session that ends)
+    loses at most ``save_freq`` steps (default: ``steps``, one checkpoint at the end). The seconds returned
+    are the training's own: each stopped segment counts up to its last checkpoint, the steps it redid after
+    that are not counted twice."""
     checkpoint = out / "checkpoints" / "last" / "pretrained_model"
-    done = out.with_suffix(".done.json")
+    done, started = out.with_suffix(".done.json"), out.with_suffix(".started.json")
     command = [
         str(BIN / entry_point),
         f"--policy.type={policy_type}",
@@ -81,7 +90,7 @@ def lerobot_train(
         f"--output_dir={out}",
         f"--steps={steps}",
         f"--batch_size={batch_size}",
-        f"--save_freq={steps}",
+        f"--save_freq={min(save_freq or steps, steps)}",
         f"--log_freq={log_freq}",
         "--num_workers=1",  # one loader beside the trainer: more only fight it for 2 cores
         f"--seed={seed}",
@@ -95,10 +104,36 @@ def lerobot_train(
             print(f"[train] reusing the finished training in {out} ({finished['seconds']:.0f} s when it ran)")
             return checkpoint, finished["seconds"]
     done.unlink(missing_ok=True)
-    shutil.rmtree(out, ignore_errors=True)
-    seconds = run_logged(command, out.with_suffix(".log"), label)
-    done.write_text(json.dumps({"command": command, "seconds": seconds}, indent=1))
+    progress = _stopped_training(started, command, out) if reuse_finished else None
+    if progress is None:
+        shutil.rmtree(out, ignore_errors=True)
+        progress, run = {"seconds": 0.0, "resumes": 0}, command
+    else:
+        step = json.loads((out / "checkpoints" / "last" / "training_state" / "training_step.json").read_text())["step"]
+        print(f"[train] resuming the stopped training in {out} at step {step} of {steps}")
+        run = [str(BIN / entry_point), f"--config_path={checkpoint / 'train_config.json'}", "--resume=true"]
+    started.write_text(json.dumps({"command": command, **progress, "segment_start": time.time()}, indent=1))
+    seconds = progress["seconds"] + run_logged(run, out.with_suffix(".log"), label, append=progress["resumes"] > 0)
+    done.write_text(json.dumps({"command": command, "seconds": seconds, "resumes": progress["resumes"]}, indent=1))
+    started.unlink()
+    final = (out / "checkpoints" / "last").resolve()
+    for kept in (out / "checkpoints").iterdir():  # the resume points: only the final checkpoint is the result
+        if kept.is_dir() and not kept.is_symlink() and kept.resolve() != final:
+            shutil.rmtree(kept)
     return checkpoint, seconds
+
+
+def _stopped_training(started: Path, command: list[str], out: Path) -> dict | None:
+    """The progress of ``command``'s stopped training in ``out`` (seconds up to its last checkpoint, resumes so
+    far, this one included), or None when there is none to resume (another command, or no checkpoint yet)."""
+    state = out / "checkpoints" / "last" / "training_state" / "training_step.json"
+    if not (started.exists() and state.exists()):
+        return None
+    record = json.loads(started.read_text())
+    if record["command"] != command:
+        return None
+    segment = max(0.0, state.stat().st_mtime - record["segment_start"])  # a checkpoint older than it adds nothing
+    return {"seconds": record["seconds"] + segment, "resumes": record["resumes"] + 1}
 
 
 def lerobot_eval(

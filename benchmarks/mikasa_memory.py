@@ -6,7 +6,7 @@ Tasks (non-privileged state observation unless noted; see ``lerobot_vpwem/envs/m
 * ``stock_cue_visible``: ``stock`` with the cued colour (one-hot) in every observation: the Markovian upper
   bound of the same policy, data and budget.
 * ``gap30`` / ``gap100`` / ``gap300`` (and ``gap5``): cue 5 steps, then a fixed cue-to-choice delay, then 20
-  steps to reach the cube: the delay sweep.
+  steps to reach the cube: the delay sweep. ``gap30_cue_visible``: ``gap30``'s Markovian upper bound.
 * ``long``: ``RememberColor3-Long-VLA-v0`` (cue 10-100, gap 50-450, 600 steps).
 * ``rgb``: ``stock`` from the 64x64 base camera + proprio.
 
@@ -29,6 +29,7 @@ success.png (per task) and delay.png (success vs delay). Reruns skip finished ru
 
 from __future__ import annotations
 
+import re
 import textwrap
 from pathlib import Path
 
@@ -83,12 +84,12 @@ def history_flags(frames: int, ratio: int = 5, sampling: str = "dense") -> tuple
     )
 
 
-def _gap_task(gap: int) -> Task:
+def _gap_task(gap: int, cue_visible: bool = False) -> Task:
     # cue 5 = subsample ratio: every strided phase holds exactly one cue frame, so strided loading works.
     return Task(
-        f"gap{gap}",
+        f"gap{gap}" + ("_cue_visible" if cue_visible else ""),
         "mikasa",
-        {"cue_steps": 5, "empty_steps": gap},
+        {"cue_steps": 5, "empty_steps": gap, **({"cue_visible": True} if cue_visible else {})},
         history_flags(5 + gap + 20, sampling="strided"),
     )
 
@@ -99,6 +100,7 @@ TASKS = {
     # memory-off DP solves this, a low score on `stock` says the control setup or budget fails, not memory.
     "stock_cue_visible": Task("stock_cue_visible", "mikasa", {"cue_visible": True}, history_flags(25)),
     **{f"gap{gap}": _gap_task(gap) for gap in (5, 30, 100, 300)},
+    "gap30_cue_visible": _gap_task(30, cue_visible=True),  # gap30's Markovian upper bound
     "long": Task("long", "mikasa", {"task": "RememberColor3-Long-VLA-v0"}, history_flags(600, ratio=10, sampling="strided")),
     "rgb": Task(
         "rgb",
@@ -175,7 +177,7 @@ def delay_plot(summary: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    gaps = {name: int(name.removeprefix("gap")) for name in TASKS if name.startswith("gap")}
+    gaps = {name: int(name.removeprefix("gap")) for name in TASKS if re.fullmatch(r"gap\d+", name)}
     fig, ax = plt.subplots(figsize=(4.8, 3.4))
     for variant in (VPWEM, *MEMORY_FIXES, INPUT_CACHE, MEMORY_OFF):
         points = sorted(
@@ -212,7 +214,7 @@ BENCHMARK = runner.Benchmark(
 
 def main() -> None:
     args, summary = runner.main(BENCHMARK)
-    if any(r["task"].startswith("gap") for r in summary):
+    if any(re.fullmatch(r"gap\d+", r["task"]) for r in summary):
         delay_plot(summary, args.out / "delay.png")
 
 

@@ -4,7 +4,8 @@ evaluated by lerobot-eval, then a table (mean ± std over seeds), a JSON file an
 A benchmark module declares its ``Task``s and ``Variant``s and calls :func:`main`. Results are written
 incrementally (``results.json`` after every run), and a rerun with the same ``--out`` skips the runs whose
 results are already there, so a long benchmark can be resumed (a run stopped during its evaluation resumes at the
-evaluation: its finished training is reused, see :func:`lerobot_cli.lerobot_train`). Runners may share one ``--out`` side by side
+evaluation: its finished training is reused; one stopped during its training resumes from its last checkpoint,
+``--save-freq`` steps apart; see :func:`lerobot_cli.lerobot_train`). Runners may share one ``--out`` side by side
 (e.g. two with ``OMP_NUM_THREADS=1`` and different ``--seeds``, which on small models gets nearly twice the
 throughput of one with two threads): see :class:`ResultsFile`.
 """
@@ -113,6 +114,12 @@ def parse_args(
     parser.add_argument(
         "--keep-checkpoints", action="store_true", help="keep each run's final checkpoint (e.g. for memory_probe.py)"
     )
+    parser.add_argument(
+        "--save-freq",
+        type=int,
+        default=1000,
+        help="checkpoint every this many training steps: a rerun resumes a stopped training from its last one",
+    )
     parser.add_argument("--device", default="cpu", help="torch device of every training and evaluation (cpu, cuda, ...)")
     parser.add_argument(
         "--trainer",
@@ -180,12 +187,13 @@ def run(
             stage1, train_s = lerobot_train(
                 dataset, run_dir / "stage1", budget.steps, budget.batch_size, seed, stage1_flags,
                 policy_type=variant.policy_type, entry_point=args.trainer, device=args.device,
-                label=f"train stage 1 {label}", reuse_finished=True,
+                label=f"train stage 1 {label}", reuse_finished=True, save_freq=args.save_freq,
             )
             flags.append(f"--policy.frozen_encoder_path={stage1}")
         checkpoint, seconds = lerobot_train(
             dataset, run_dir / "train", budget.steps, budget.batch_size, seed, flags, policy_type=variant.policy_type,
             entry_point=args.trainer, device=args.device, label=f"train {label}", reuse_finished=True,
+            save_freq=args.save_freq,
         )
         train_s += seconds
         evaluation = lerobot_eval(

@@ -2,9 +2,11 @@
 ``smoke`` budget (real collection, lerobot-train and lerobot-eval; the numbers are meaningless)."""
 
 import json
+import os
 import shutil
 import subprocess
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -120,7 +122,7 @@ def test_every_seed_sweep_hypothesis_parses_into_a_valid_policy_config_on_each_t
 def test_a_finished_training_is_reused_only_for_the_same_command_with_its_checkpoint(tmp_path, monkeypatch):
     trained = []
 
-    def fake_run_logged(command, log, label=None, cwd=None):
+    def fake_run_logged(command, log, label=None, cwd=None, append=False):
         assert not (tmp_path / "train").exists()  # a training starts from an empty output dir
         (tmp_path / "train" / "checkpoints" / "last" / "pretrained_model").mkdir(parents=True)
         trained.append(command)
@@ -139,6 +141,51 @@ def test_a_finished_training_is_reused_only_for_the_same_command_with_its_checkp
     shutil.rmtree(checkpoint)  # e.g. a benchmark without --keep-checkpoints after its evaluation
     assert train(["--policy.n_obs_steps=2"])[1] == 50.0
     assert train(["--policy.n_obs_steps=2"], reuse=False)[1] == 62.5 and len(trained) == 5
+
+
+def test_a_training_stopped_midway_resumes_from_its_last_checkpoint_and_counts_its_seconds_once(tmp_path, monkeypatch):
+    out, calls = tmp_path / "train", []
+
+    def checkpoint_at(step: int, mtime: float) -> None:
+        state = out / "checkpoints" / f"{step:06d}" / "training_state"
+        state.mkdir(parents=True)
+        (state / "training_step.json").write_text(json.dumps({"step": step}))
+        (state.parent / "pretrained_model").mkdir()
+        os.utime(state / "training_step.json", (mtime, mtime))
+        last = out / "checkpoints" / "last"
+        last.unlink(missing_ok=True)
+        last.symlink_to(state.parent.name)
+
+    def stopped(command, log, label=None, cwd=None, append=False):  # saved step 4, then the session ended
+        calls.append((command, append))
+        started = json.loads(out.with_suffix(".started.json").read_text())
+        checkpoint_at(4, started["segment_start"] + 30.0)
+        raise KeyboardInterrupt
+
+    def finishes(command, log, label=None, cwd=None, append=False):
+        calls.append((command, append))
+        checkpoint_at(10, time.time())
+        return 20.0
+
+    def train(fake):
+        monkeypatch.setattr(lerobot_cli, "run_logged", fake)
+        return lerobot_cli.lerobot_train(tmp_path / "data", out, 10, 4, 1, ["--policy.n_obs_steps=2"], reuse_finished=True, save_freq=4)
+
+    with pytest.raises(KeyboardInterrupt):
+        train(stopped)
+    assert "--save_freq=4" in calls[0][0] and not calls[0][1]
+    checkpoint, seconds = train(finishes)
+    resume, append = calls[1]
+    assert resume[1:] == [f"--config_path={out / 'checkpoints/last/pretrained_model/train_config.json'}", "--resume=true"]
+    assert append  # the log keeps the first segment's output
+    assert seconds == pytest.approx(50.0)  # 30 s up to the step-4 checkpoint + the 20 s that finished it
+    assert json.loads(out.with_suffix(".done.json").read_text())["resumes"] == 1
+    assert not out.with_suffix(".started.json").exists()
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000010", "last"]  # resume points dropped
+    assert train(finishes) == (checkpoint, seconds) and len(calls) == 2  # finished: reused, not resumed
+    (out.with_suffix(".done.json")).unlink()
+    out.with_suffix(".started.json").write_text(json.dumps({"command": ["another"], "seconds": 5.0, "resumes": 0, "segment_start": 0.0}))
+    assert train(finishes)[1] == 20.0 and "--resume=true" not in calls[2][0]  # another command starts over
 
 
 def test_a_resumed_run_trained_on_other_demos_is_reported_not_retrained(tmp_path, capsys):
@@ -273,6 +320,14 @@ def test_cue_recall_baselines_benchmark_runs_end_to_end(tmp_path):
     run_dir = tmp_path / "cue_recall_delay38" / "dp_ptp_l_8_seed1_steps4"
     assert (run_dir / "eval.log").is_file()
     assert (run_dir / "train" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
+
+
+def test_gap30_s_upper_bound_shows_the_cue_and_stays_off_the_delay_plot(tmp_path):
+    gap30, upper = mikasa_memory.TASKS["gap30"], mikasa_memory.TASKS["gap30_cue_visible"]
+    assert upper.env == {**gap30.env, "cue_visible": True} and upper.policy_flags == gap30.policy_flags
+    run = {"variant": "DP (memory off)", "success_mean": 0.5, "success_std": 0.0}
+    mikasa_memory.delay_plot([{**run, "task": "gap30"}, {**run, "task": "gap30_cue_visible"}], tmp_path / "delay.png")
+    assert (tmp_path / "delay.png").is_file()  # a delay read from "gap30_cue_visible" would raise
 
 
 def test_an_unknown_variant_name_is_refused_before_any_work(tmp_path):
