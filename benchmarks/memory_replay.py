@@ -3,9 +3,9 @@
 Feeds demos frame by frame through ``select_action`` (the inference path: one frame at a time, the memory pushed
 as the episode goes) and compares, at every frame, the episodic memory it holds with the one the training path
 (``encode_history`` on the training sample at that frame, built by ``LeRobotDataset`` with the policy's delta
-indices) computes, both with the EMA weights that inference uses. The largest relative difference is ~0 only where
-training pushes the frames inference pushes (``history_sampling=dense`` with ``memory_frame_choice=first``);
-``strided`` or ``random`` training reads other frames of the same segments by design.
+indices) computes, both with the EMA weights that inference uses. The largest relative difference is ~0 where
+training pushes the frames inference pushes: ``history_sampling=strided`` (inference keeps one state per phase) and
+``dense`` with ``memory_frame_choice=first``; ``random`` training reads other frames of the same segments by design.
 
     python benchmarks/memory_replay.py --policy-path RUN/train/checkpoints/last/pretrained_model \\
         --dataset outputs/seed_sweep/data/cue_recall_delay100_60 --episodes 3

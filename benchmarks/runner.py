@@ -310,10 +310,15 @@ def _dataset_root(task: Task, budget: Budget, out: Path) -> Path:
 
 
 def _dataset(task: Task, budget: Budget, out: Path, results: dict) -> Path:
-    root = _dataset_root(task, budget, out)
-    if root.exists() and str(root) in results["datasets"]:
+    # Recorded by absolute path: the same --out spelled relative to another directory is the same dataset,
+    # not an unrecorded (interrupted) collection to delete and collect again.
+    root = _dataset_root(task, budget, out).resolve()
+    if root.exists() and str(root) in {str(Path(key).resolve()) for key in results["datasets"]}:
         check_dataset_matches_env(root, task)
-        return root
+        held = json.loads((root / "meta" / "info.json").read_text())["total_episodes"]
+        if held == budget.episodes:
+            return root
+        print(f"[runner] {root} holds {held} of its {budget.episodes} episodes: collecting it again")
     shutil.rmtree(root, ignore_errors=True)
     root, expert_success = collect_dataset(
         task.env_type, root, budget.episodes, seed=0, successes_only=budget.successful_demos_only, **task.env

@@ -217,6 +217,30 @@ def test_a_successes_only_budget_collects_its_demos_with_successes_only(tmp_path
     }
 
 
+def test_a_recorded_dataset_is_found_from_any_spelling_of_out_and_collected_again_when_incomplete(
+    tmp_path, monkeypatch, capsys
+):
+    collected = []
+
+    def fake_collect(env_type, root, episodes, **kwargs):
+        collected.append(root)
+        (root / "meta").mkdir(parents=True)
+        (root / "meta" / "info.json").write_text(json.dumps({"total_episodes": episodes}))
+        return root, 1.0
+
+    monkeypatch.setattr(runner, "collect_dataset", fake_collect)
+    monkeypatch.setattr(runner, "check_dataset_matches_env", lambda root, task: None)
+    task, budget = mikasa_memory.TASKS["gap30"], mikasa_memory.BUDGETS["smoke"]
+    (tmp_path / "bench").mkdir()
+    results = {"datasets": {}}
+    root = runner._dataset(task, budget, tmp_path / "bench", results)
+    monkeypatch.chdir(tmp_path / "bench")
+    assert runner._dataset(task, budget, Path("../bench"), results) == root and len(collected) == 1  # not deleted
+    (root / "meta" / "info.json").write_text(json.dumps({"total_episodes": budget.episodes - 1}))  # cut short
+    assert runner._dataset(task, budget, Path("."), results) == root and len(collected) == 2
+    assert f"holds {budget.episodes - 1} of its {budget.episodes} episodes" in capsys.readouterr().out
+
+
 def test_runners_sharing_an_out_keep_each_others_runs_and_no_seed_twice(tmp_path, capsys):
     import fcntl
 
@@ -410,7 +434,8 @@ def test_the_probe_says_where_each_cue_s_episodes_ended_and_how_the_cues_lie_in_
 
 
 def test_memory_probe_runs_on_a_saved_checkpoint(tmp_path):
-    _save_cue_recall_policy(tmp_path / "model")
+    # CueRecall's benchmarks train dense + first: frame 0, the only cue frame here, is in every memory after step 2
+    _save_cue_recall_policy(tmp_path / "model", history_sampling="dense", memory_frame_choice="first")
     args = ["--policy-path", str(tmp_path / "model"), "--cue-steps", "1", "--go-step", "8", "--episode-length", "10",
             "--episodes-per-target", "2", "--every", "3", "--hold-still", "--out", str(tmp_path / "probe")]
     assert memory_probe.main(args) == 0

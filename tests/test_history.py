@@ -69,7 +69,7 @@ def test_inference_memory_equals_training_memory(n_obs, options):
     with torch.no_grad():
         for t in range(length):
             policy.observe({"observation.state": episode["observation.state"][:, t]})
-            memories.append((policy.memory_state.compressor_state.memory.clone(), policy.memory_state.window.clone()))
+            memories.append((policy.memory_state.episodic.clone(), policy.memory_state.window.clone()))
         for t in [0, 1, 4, 7, 13, 19]:
             batch = history_batch(policy.config, episode, torch.tensor([t]))
             working, episodic, _ = policy.encode_history(batch)
@@ -90,20 +90,26 @@ def test_strided_delta_indices_fetch_only_the_memory_candidates():
     assert policy.config.max_memory_frames == 8
 
 
-@pytest.mark.parametrize("n_obs", [1, 2])
-def test_strided_training_memory_equals_inference_at_the_inference_phase(n_obs):
-    """When (t - L) is a multiple of the ratio, the strided sample pushes exactly inference's frames."""
-    policy = tiny_policy(use_ema=False, n_obs_steps=n_obs).eval()
-    ratio, length = policy.config.subsample_ratio, 22
-    episode = {"observation.state": torch.randn(1, length, STATE_DIM)}
+@pytest.mark.parametrize("n_obs,options", [(1, {}), (2, {}), (2, {"memory_gate": True}), (3, {"memory_carry": True})])
+def test_strided_training_memory_equals_inference_at_every_frame(n_obs, options):
+    """A strided sample at frame t pushes t-L, t-L-r, ...; inference keeps one state per phase and reads the
+    one that just took frame t-L, so both compute the same memory at every t, not only at (t - L) mod r = 0."""
+    policy = tiny_policy(use_ema=False, n_obs_steps=n_obs, max_history_frames=40, **options).eval()
+    if policy.model.compressor.write_gate is not None:  # a trained gate: the keep gate depends on both of its inputs
+        torch.nn.init.normal_(policy.model.compressor.write_gate.weight, std=0.3)
+    ratio, length = policy.config.subsample_ratio, 23
+    assert policy.config.history_sampling == "strided" and ratio > 1
+    episodes = {"observation.state": torch.randn(2, length, STATE_DIM)}
     memories = []
     with torch.no_grad():
         for t in range(length):
-            policy.observe({"observation.state": episode["observation.state"][:, t]})
-            memories.append(policy.memory_state.compressor_state.memory.clone())
-        for t in range(n_obs, length, ratio):
-            _, episodic, _ = policy.encode_history(history_batch(policy.config, episode, torch.tensor([t])))
+            policy.observe({"observation.state": episodes["observation.state"][:, t]})
+            memories.append(policy.memory_state.episodic.clone())
+        assert policy.memory_state.compressor_state.memory.shape[0] == 2 * ratio  # one state per phase and row
+        for t in range(length):
+            _, episodic, _ = policy.encode_history(history_batch(policy.config, episodes, torch.tensor([t, t])))
             torch.testing.assert_close(episodic, memories[t], atol=1e-5, rtol=1e-4)
+        assert not torch.allclose(memories[n_obs + 1], memories[n_obs + ratio])  # the phases hold other frames
 
 
 def test_padding_that_disagrees_with_timestamps_is_rejected():

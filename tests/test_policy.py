@@ -403,7 +403,7 @@ def test_memory_batch_norm_is_the_default_and_reads_a_normalised_memory():
     policy.eval().reset()
     for _ in range(8):
         policy.select_action(frame(batch_size=3))
-    raw = policy.memory_state.compressor_state.memory
+    raw = policy.memory_state.episodic
     norm = policy.inference_model.memory_norm
     expected = (raw - norm.running_mean) / torch.sqrt(norm.running_var + norm.eps) * norm.weight + norm.bias
     torch.testing.assert_close(policy.episodic_memory, expected)  # what the denoiser reads

@@ -144,11 +144,27 @@ class EncodedHistory:
 
 @dataclass(frozen=True)
 class InferenceMemory:
-    """Everything ``select_action`` remembers about the running episodes, one row per env."""
+    """Everything ``select_action`` remembers about the running episodes, one row per env.
+
+    With ``history_sampling="strided"`` a training sample at frame t pushes frames t-L, t-L-r, ...: its newest
+    push is always the frame that just left the window. Inference keeps one compressor state per phase
+    (``phases`` = r) to match it at every frame: the frame leaving the window goes into the state of its phase
+    (frame mod r), and the memory read is that state's, so inference computes exactly the memory that training
+    does at every frame (one push per frame, r states; with ``"dense"`` one state pushed every r-th frame)."""
 
     step: Tensor  # (B,) episode frame index of the newest observed frame
     window: Tensor  # (B, L, D) working memory, oldest first
-    compressor_state: CompressorState | None  # caches and episodic memory; None without episodic memory
+    compressor_state: CompressorState | None  # (B * phases) rows, row b * phases + p; None without episodic memory
+    phases: int = 1
+
+    @property
+    def episodic(self) -> Tensor | None:
+        """(B, M, D) the raw episodic memory after the newest frame: the state of the phase pushed last."""
+        if self.compressor_state is None:
+            return None
+        memory = self.compressor_state.memory.unflatten(0, (-1, self.phases))  # (B, phases, M, D)
+        phase = (self.step - self.window.shape[1]).clamp(min=0) % self.phases  # (B,); no push yet: all empty
+        return memory[torch.arange(memory.shape[0], device=memory.device), phase]
 
 
 def make_noise_scheduler(config: VpwemConfig) -> DDPMScheduler | DDIMScheduler:
@@ -276,7 +292,7 @@ class VpwemPolicy(PreTrainedPolicy):
         reads it; None before the first frame or without episodic memory. For probes (``benchmarks/``)."""
         if self._memory is None or self._memory.compressor_state is None:
             return None
-        return self.inference_model.normalize_memory(self._memory.compressor_state.memory)
+        return self.inference_model.normalize_memory(self._memory.episodic)
 
     @property
     def executed_actions(self) -> Tensor | None:
@@ -566,12 +582,14 @@ class VpwemPolicy(PreTrainedPolicy):
         memory = self._memory
         if memory is not None and self._past_the_longest_training_episode(memory.step + 1):
             memory = self._memory = None  # on_long_episode="reset": this frame starts a new episode memory
+        phases = self.config.subsample_ratio if self.config.history_sampling == "strided" else 1
         if memory is None:  # first frame of the episodes: pad the window with it, as training pads
-            state = model.compressor.empty_state(batch_size) if model.compressor is not None else None
+            state = model.compressor.empty_state(batch_size * phases) if model.compressor is not None else None
             self._memory = InferenceMemory(
                 step=torch.zeros(batch_size, dtype=torch.long, device=embedding.device),
                 window=embedding[:, None].expand(-1, n_obs, -1).clone(),
                 compressor_state=state,
+                phases=phases,
             )
             return
         if memory.window.shape[0] != batch_size:
@@ -584,11 +602,14 @@ class VpwemPolicy(PreTrainedPolicy):
         out_frame = step - n_obs  # episode index of the frame leaving the window now
         state = memory.compressor_state
         if state is not None:
-            push = (out_frame >= 0) & (out_frame % self.config.subsample_ratio == 0)
+            # (B * phases,): row (b, p) pushes frame out_frame[b] when it is in phase p's segment schedule
+            phase = torch.arange(phases, device=step.device).repeat(batch_size)
+            out_rows = out_frame.repeat_interleave(phases)
+            push = (out_rows >= 0) & (out_rows % self.config.subsample_ratio == phase)
             if bool(push.any()):
-                state = model.compressor.push(state, leaving, out_frame, push)
+                state = model.compressor.push(state, leaving.repeat_interleave(phases, dim=0), out_rows, push)
         window = torch.cat([memory.window[:, 1:], embedding[:, None]], dim=1)
-        self._memory = InferenceMemory(step=step, window=window, compressor_state=state)
+        self._memory = InferenceMemory(step=step, window=window, compressor_state=state, phases=phases)
 
     def _past_the_longest_training_episode(self, step: Tensor) -> bool:
         """step (B,): the new frame's episode index per row (read back only while ``on_long_episode`` still has
