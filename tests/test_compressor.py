@@ -69,6 +69,20 @@ def test_unpushed_rows_keep_their_state():
     assert not torch.equal(new.memory[0], state.memory[0])
 
 
+def test_pushing_a_subset_of_rows_equals_pushing_them_in_the_whole_state():
+    """What inference's per-phase states rely on: select rows, push them, put them back."""
+    compressor = make_compressor()
+    state, _ = unroll(compressor, torch.randn(5, 3, DIM))
+    frames, index = torch.randn(2, DIM), torch.tensor([3, 1])
+    sub = compressor.push(state.rows(index), frames, torch.tensor([3, 3]), torch.ones(2, dtype=torch.bool))
+    whole = torch.zeros(5, DIM).index_copy(0, index, frames)
+    mask = torch.zeros(5, dtype=torch.bool).index_fill(0, index, True)
+    expected = compressor.push(state, whole, torch.full((5,), 3), mask)
+    merged = state.with_rows(index, sub)
+    for name in vars(expected):
+        torch.testing.assert_close(getattr(merged, name), getattr(expected, name), msg=name)
+
+
 def test_cached_tensors_are_detached_and_only_last_pass_has_gradient():
     compressor = make_compressor().train()
     frames = torch.randn(2, 5, DIM, requires_grad=True)

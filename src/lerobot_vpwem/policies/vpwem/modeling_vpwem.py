@@ -602,12 +602,12 @@ class VpwemPolicy(PreTrainedPolicy):
         out_frame = step - n_obs  # episode index of the frame leaving the window now
         state = memory.compressor_state
         if state is not None:
-            # (B * phases,): row (b, p) pushes frame out_frame[b] when it is in phase p's segment schedule
-            phase = torch.arange(phases, device=step.device).repeat(batch_size)
-            out_rows = out_frame.repeat_interleave(phases)
-            push = (out_rows >= 0) & (out_rows % self.config.subsample_ratio == phase)
+            push = (out_frame >= 0) & (out_frame % (self.config.subsample_ratio // phases) == 0)  # (B,)
             if bool(push.any()):
-                state = model.compressor.push(state, leaving.repeat_interleave(phases, dim=0), out_rows, push)
+                # each env row pushes into one state: its phase's, row b * phases + out_frame mod phases
+                index = torch.arange(batch_size, device=step.device) * phases + out_frame.clamp(min=0) % phases
+                pushed = model.compressor.push(state.rows(index), leaving, out_frame, push)
+                state = state.with_rows(index, pushed)
         window = torch.cat([memory.window[:, 1:], embedding[:, None]], dim=1)
         self._memory = InferenceMemory(step=step, window=window, compressor_state=state, phases=phases)
 
