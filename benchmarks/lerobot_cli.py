@@ -112,6 +112,7 @@ def lerobot_train(
         step = json.loads((out / "checkpoints" / "last" / "training_state" / "training_step.json").read_text())["step"]
         print(f"[train] resuming the stopped training in {out} at step {step} of {steps}")
         run = [str(BIN / entry_point), f"--config_path={checkpoint / 'train_config.json'}", "--resume=true"]
+    started.parent.mkdir(parents=True, exist_ok=True)
     started.write_text(json.dumps({"command": command, **progress, "segment_start": time.time()}, indent=1))
     seconds = progress["seconds"] + run_logged(run, out.with_suffix(".log"), label, append=progress["resumes"] > 0)
     done.write_text(json.dumps({"command": command, "seconds": seconds, "resumes": progress["resumes"]}, indent=1))

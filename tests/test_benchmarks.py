@@ -144,7 +144,7 @@ def test_a_finished_training_is_reused_only_for_the_same_command_with_its_checkp
 
 
 def test_a_training_stopped_midway_resumes_from_its_last_checkpoint_and_counts_its_seconds_once(tmp_path, monkeypatch):
-    out, calls = tmp_path / "train", []
+    out, calls = tmp_path / "run" / "train", []  # the run's folder does not exist yet
 
     def checkpoint_at(step: int, mtime: float) -> None:
         state = out / "checkpoints" / f"{step:06d}" / "training_state"
