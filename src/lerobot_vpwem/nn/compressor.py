@@ -62,16 +62,21 @@ class CompressorState:
     frame_kv: Tensor  # (N, B, S, 2D) block n's cross-attention keys | values of each cached frame
     summary_kv: Tensor  # (N, B, S, M, 2D) block n's self-attention keys | values of its summary cache
 
-    _ROW_DIMS = {"obs_cache": 0, "obs_valid": 0, "summaries": 1, "summary_valid": 0, "memory": 0, "frame_kv": 1, "summary_kv": 1}
+    # the batch axis of each field (the per-block tensors lead with the block axis)
+    _ROW_DIMS = {
+        "obs_cache": 0, "obs_valid": 0, "summaries": 1, "summary_valid": 0, "memory": 0, "frame_kv": 1, "summary_kv": 1
+    }
 
     def rows(self, index: Tensor) -> CompressorState:
         """The state of rows ``index`` (K,) only."""
-        return CompressorState(**{name: getattr(self, name).index_select(dim, index) for name, dim in self._ROW_DIMS.items()})
+        fields = self._ROW_DIMS.items()
+        return CompressorState(**{name: getattr(self, name).index_select(dim, index) for name, dim in fields})
 
     def with_rows(self, index: Tensor, rows: CompressorState) -> CompressorState:
         """This state with rows ``index`` (K,) replaced by ``rows`` (a state of K rows)."""
+        fields = self._ROW_DIMS.items()
         return CompressorState(
-            **{name: getattr(self, name).index_copy(dim, index, getattr(rows, name)) for name, dim in self._ROW_DIMS.items()}
+            **{name: getattr(self, name).index_copy(dim, index, getattr(rows, name)) for name, dim in fields}
         )
 
 
