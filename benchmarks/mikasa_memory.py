@@ -29,7 +29,6 @@ success.png (per task) and delay.png (success vs delay). Reruns skip finished ru
 
 from __future__ import annotations
 
-import re
 import textwrap
 from pathlib import Path
 
@@ -94,12 +93,13 @@ def _gap_task(gap: int, cue_visible: bool = False) -> Task:
     )
 
 
+GAPS = {f"gap{gap}": gap for gap in (5, 30, 100, 300)}  # the delay sweep: task name -> cue-to-choice delay
 TASKS = {
     "stock": Task("stock", "mikasa", {}, history_flags(25)),
     # The Markovian upper bound: the same task with the cued colour in every observation. Until the
     # memory-off DP solves this, a low score on `stock` says the control setup or budget fails, not memory.
     "stock_cue_visible": Task("stock_cue_visible", "mikasa", {"cue_visible": True}, history_flags(25)),
-    **{f"gap{gap}": _gap_task(gap) for gap in (5, 30, 100, 300)},
+    **{name: _gap_task(gap) for name, gap in GAPS.items()},
     "gap30_cue_visible": _gap_task(30, cue_visible=True),  # gap30's Markovian upper bound
     "long": Task("long", "mikasa", {"task": "RememberColor3-Long-VLA-v0"}, history_flags(600, ratio=10, sampling="strided")),
     "rgb": Task(
@@ -177,13 +177,12 @@ def delay_plot(summary: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    gaps = {name: int(name.removeprefix("gap")) for name in TASKS if re.fullmatch(r"gap\d+", name)}
     fig, ax = plt.subplots(figsize=(4.8, 3.4))
     for variant in (VPWEM, *MEMORY_FIXES, INPUT_CACHE, MEMORY_OFF):
         points = sorted(
-            (gaps[r["task"]], r["success_mean"], r["success_std"])
+            (GAPS[r["task"]], r["success_mean"], r["success_std"])
             for r in summary
-            if r["task"] in gaps and r["variant"] == variant.name
+            if r["task"] in GAPS and r["variant"] == variant.name
         )
         if points:
             x, y, err = zip(*points, strict=True)
@@ -214,7 +213,7 @@ BENCHMARK = runner.Benchmark(
 
 def main() -> None:
     args, summary = runner.main(BENCHMARK)
-    if any(re.fullmatch(r"gap\d+", r["task"]) for r in summary):
+    if any(r["task"] in GAPS for r in summary):
         delay_plot(summary, args.out / "delay.png")
 
 

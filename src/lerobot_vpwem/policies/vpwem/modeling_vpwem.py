@@ -162,9 +162,13 @@ class InferenceMemory:
         """(B, M, D) the raw episodic memory after the newest frame: the state of the phase pushed last."""
         if self.compressor_state is None:
             return None
-        memory = self.compressor_state.memory.unflatten(0, (-1, self.phases))  # (B, phases, M, D)
-        phase = (self.step - self.window.shape[1]).clamp(min=0) % self.phases  # (B,); no push yet: all empty
-        return memory[torch.arange(memory.shape[0], device=memory.device), phase]
+        return self.compressor_state.memory[phase_rows(self.step - self.window.shape[1], self.phases)]
+
+
+def phase_rows(out_frame: Tensor, phases: int) -> Tensor:
+    """(B,) the compressor-state row of each env row's phase for the frame ``out_frame`` (B,) leaving the window:
+    row b * phases + out_frame mod phases (before any frame has left, phase 0: every state is still empty)."""
+    return torch.arange(out_frame.shape[0], device=out_frame.device) * phases + out_frame.clamp(min=0) % phases
 
 
 def make_noise_scheduler(config: VpwemConfig) -> DDPMScheduler | DDIMScheduler:
@@ -602,10 +606,11 @@ class VpwemPolicy(PreTrainedPolicy):
         out_frame = step - n_obs  # episode index of the frame leaving the window now
         state = memory.compressor_state
         if state is not None:
-            push = (out_frame >= 0) & (out_frame % (self.config.subsample_ratio // phases) == 0)  # (B,)
+            # frames between two pushes of one state: r with a single state, 1 with one state per phase
+            period = self.config.subsample_ratio // phases
+            push = (out_frame >= 0) & (out_frame % period == 0)  # (B,)
             if bool(push.any()):
-                # each env row pushes into one state: its phase's, row b * phases + out_frame mod phases
-                index = torch.arange(batch_size, device=step.device) * phases + out_frame.clamp(min=0) % phases
+                index = phase_rows(out_frame, phases)  # each env row pushes into its phase's state only
                 pushed = model.compressor.push(state.rows(index), leaving, out_frame, push)
                 state = state.with_rows(index, pushed)
         window = torch.cat([memory.window[:, 1:], embedding[:, None]], dim=1)
