@@ -1,6 +1,7 @@
 """robosuite Long-Horizon Square: DP-VPWEM vs memory-off DP vs DP-PTP (L = 8), same data, budget and seeds.
 
-Task ``lhsq`` (``--env.type=long_square``, state mode, ``lerobot_vpwem/envs/long_square.py``): put the nut on
+Task ``lhsq`` (``--env.type=long_square``, state mode, the controller's delta actions; ``lhsq_absolute``: the
+end-effector pose to reach, ``--env.action_mode=absolute``; ``lerobot_vpwem/envs/long_square.py``): put the nut on
 the square peg, rest at home, then move it to the peg farther from where it started: once the robot is home
 only the first ~30 frames (before the nut is lifted) tell the target peg. Strict staged success; a policy
 that gets every step right but guesses the peg scores 1/2 of the episodes it completes. Episodes are capped
@@ -48,9 +49,15 @@ BASE_FLAGS = (
 )
 # The whole episode is the history; memory frames every 10 steps (the nut's start is visible for ~30).
 HISTORY = mikasa_memory.history_flags(EPISODE_LENGTH, ratio=10, sampling="strided")
-TASKS = {"lhsq": Task("lhsq", "long_square", {"episode_length": EPISODE_LENGTH}, HISTORY)}
+TASKS = {
+    "lhsq": Task("lhsq", "long_square", {"episode_length": EPISODE_LENGTH}, HISTORY),
+    # The same task with the end-effector pose to reach as the action (``--env.action_mode=absolute``).
+    "lhsq_absolute": Task(
+        "lhsq_absolute", "long_square", {"episode_length": EPISODE_LENGTH, "action_mode": "absolute"}, HISTORY
+    ),
+}
 _DP_PTP = next(row for row in baselines.ROWS if row.name == "DP-PTP (L=8)")
-VARIANTS = {"lhsq": [mikasa_memory.VPWEM, mikasa_memory.MEMORY_OFF, _DP_PTP]}
+VARIANTS = {task: [mikasa_memory.VPWEM, mikasa_memory.MEMORY_OFF, _DP_PTP] for task in TASKS}
 
 BENCHMARK = runner.Benchmark(
     title="robosuite Long-Horizon Square: DP-VPWEM vs memory-off DP vs DP-PTP",

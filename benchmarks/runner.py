@@ -120,6 +120,11 @@ def parse_args(
         default=1000,
         help="checkpoint every this many training steps: a rerun resumes a stopped training from its last one",
     )
+    parser.add_argument(
+        "--report-only",
+        action="store_true",
+        help="write the report of the recorded runs among the selected ones; collect and train nothing",
+    )
     parser.add_argument("--device", default="cpu", help="torch device of every training and evaluation (cpu, cuda, ...)")
     parser.add_argument(
         "--trainer",
@@ -178,6 +183,9 @@ def run(
             _warn_if_flags_changed(recorded, flags, label, out)
             _warn_if_dataset_changed(recorded, _dataset_root(task, budget, out), label, out)
             continue
+        if args.report_only:
+            print(f"[runner] {task.name} {label} at {budget.steps} steps is not recorded: not trained (--report-only)")
+            continue
         with results_file.update() as results:  # a side-by-side runner waits instead of collecting the same data
             dataset = _dataset(task, budget, out, results)
         run_dir = out / task.name / f"{variant.slug}_seed{seed}_steps{budget.steps}"  # --steps runs do not clash
@@ -225,6 +233,8 @@ def run(
             for stage in ("stage1", "train"):  # keep logs, not weights
                 shutil.rmtree(run_dir / stage / "checkpoints", ignore_errors=True)
     with results_file.update() as results:
+        if args.report_only:
+            return results  # the setup stays that of the last command that ran something
         results["setup"] = {
             "command": "python " + " ".join(sys.argv),
             "budget": asdict(budget),

@@ -356,10 +356,32 @@ def test_gap30_s_upper_bound_shows_the_cue_and_stays_off_the_delay_plot(tmp_path
 
 def test_an_unknown_variant_name_is_refused_before_any_work(tmp_path):
     args = runner.argparse.Namespace(
-        budget_spec=mikasa_memory.BUDGETS["smoke"], out=tmp_path, tasks="stock", variants="DP-VPWEM,DP (memroy off)"
+        budget_spec=mikasa_memory.BUDGETS["smoke"], out=tmp_path, tasks="stock", variants="DP-VPWEM,DP (memroy off)",
+        report_only=False,
     )
     with pytest.raises(SystemExit, match=r"unknown variant\(s\) \['DP \(memroy off\)'\]"):
         runner.run(args, mikasa_memory.TASKS, mikasa_memory.VARIANTS, mikasa_memory.BASE_FLAGS, "t")
+    assert not (tmp_path / "data").exists()
+
+
+def test_report_only_reports_the_recorded_runs_and_trains_nothing(tmp_path, monkeypatch, capsys):
+    def refuse(*args, **kwargs):
+        raise AssertionError("--report-only collected or trained")
+
+    monkeypatch.setattr(runner, "collect_dataset", refuse)
+    monkeypatch.setattr(runner, "lerobot_train", refuse)
+    budget = mikasa_memory.BUDGETS["smoke"]
+    dataset = str(runner._dataset_root(mikasa_memory.TASKS["stock"], budget, tmp_path))
+    recorded = {"task": "stock", "variant": "DP (memory off)", "seed": 1, "steps": budget.steps, "success": 0.5,
+                "dataset": dataset}
+    runner.ResultsFile(tmp_path).add_run(recorded)
+    setup = json.loads((tmp_path / "results.json").read_text()).get("setup")
+    args = runner.argparse.Namespace(
+        budget_spec=budget, out=tmp_path, tasks="stock", variants="DP-VPWEM,DP (memory off)", report_only=True
+    )
+    results = runner.run(args, mikasa_memory.TASKS, mikasa_memory.VARIANTS, mikasa_memory.BASE_FLAGS, "t")
+    assert results["runs"] == [recorded] and results.get("setup") == setup
+    assert f"stock DP-VPWEM seed 1 at {budget.steps} steps is not recorded" in capsys.readouterr().out
     assert not (tmp_path / "data").exists()
 
 

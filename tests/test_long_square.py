@@ -21,6 +21,8 @@ from lerobot_vpwem.envs import LongSquareEnv
 from lerobot_vpwem.envs.collect import collect_dataset
 from lerobot_vpwem.envs.experts import DEFAULT_NOISE, NoisyExpert
 from lerobot_vpwem.envs.long_square import (
+    ABSOLUTE_ACTION_NAMES,
+    ACTION_NAMES,
     ENV_STATE_NAMES,
     FIRST_PEG,
     NUT_TABLE_Z,
@@ -29,6 +31,7 @@ from lerobot_vpwem.envs.long_square import (
     STAGES,
     LongHorizonSquare,
     rotation_6d,
+    rotation_from_6d,
     target_peg_for,
 )
 from lerobot_vpwem.envs.long_square_expert import SCRIPT, long_square_expert
@@ -154,13 +157,14 @@ def test_the_expert_goes_through_every_stage_in_order(env, side):
     assert env.peg_under_nut() == env.target_peg
 
 
-def test_lerobot_builds_the_env_from_its_config():
+@pytest.mark.parametrize("action_mode, action_dim", [("delta", 7), ("absolute", 10)])
+def test_lerobot_builds_the_env_from_its_config(action_mode, action_dim):
     from lerobot.envs.factory import make_env, make_env_config
     from lerobot.envs.utils import env_to_policy_features, preprocess_observation
 
-    cfg = make_env_config("long_square", episode_length=4)
+    cfg = make_env_config("long_square", episode_length=4, action_mode=action_mode)
     assert {k: v.shape for k, v in env_to_policy_features(cfg).items()} == {
-        "action": (7,), "observation.state": (25,), "observation.environment_state": (18,)
+        "action": (action_dim,), "observation.state": (25,), "observation.environment_state": (18,)
     }
     vec = make_env(cfg, n_envs=1)["long_square"][0]
     obs, _ = vec.reset(seed=[0])
@@ -168,11 +172,56 @@ def test_lerobot_builds_the_env_from_its_config():
     assert {k: tuple(v.shape) for k, v in batch.items()} == {
         "observation.state": (1, 25), "observation.environment_state": (1, 18)
     }
+    hold = vec.call("action_from_expert", HOLD)[0][None]  # stay where the arm is, either mode
     for _ in range(4):
-        obs, _, terminated, truncated, info = vec.step(np.zeros((1, 7), np.float32))
+        obs, _, terminated, truncated, info = vec.step(hold)
     assert truncated.all() and not terminated.any()
     assert info["final_info"]["is_success"].dtype == bool
     vec.close()
+
+
+# --- absolute actions ----------------------------------------------------------------------------------
+
+
+def test_rotation_from_6d_inverts_rotation_6d_and_makes_noisy_columns_a_rotation():
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(0)
+    for matrix in Rotation.random(20, random_state=1).as_matrix():
+        np.testing.assert_allclose(rotation_from_6d(rotation_6d(matrix)), matrix, atol=1e-12)
+        noisy = rotation_from_6d(rotation_6d(matrix) + 0.05 * rng.standard_normal(6))
+        np.testing.assert_allclose(noisy @ noisy.T, np.eye(3), atol=1e-12)
+        assert np.isclose(np.linalg.det(noisy), 1.0) and np.abs(noisy - matrix).max() < 0.2
+
+
+def test_absolute_actions_make_the_same_motion_as_the_expert_s_delta_commands(env):
+    """The noisy expert, the same seeds, in both modes: the absolute env records the pose each command moves to
+    and turns it back into that command, so the two episodes are one."""
+    absolute = LongHorizonSquare(action_mode="absolute", render_mode=None)
+    assert absolute.action_names == ABSOLUTE_ACTION_NAMES and env.action_names == ACTION_NAMES
+    assert absolute.action_space.shape == (10,) and absolute.expert_action_space == env.action_space
+    runs = {}
+    for mode, task in (("delta", env), ("absolute", absolute)):
+        expert = NoisyExpert(long_square_expert, DEFAULT_NOISE["long_square"], seed=5)
+        obs, _ = task.reset(seed=5)
+        states, actions = [features(obs)], []
+        for _ in range(120):  # past the first grasp and lift
+            actions.append(expert(task))
+            obs, *_ = task.step(actions[-1])
+            states.append(features(obs))
+        runs[mode] = np.array(states), np.array(actions), task.expert_state.index
+    absolute.close()
+    np.testing.assert_allclose(runs["absolute"][0], runs["delta"][0], atol=1e-4)
+    assert runs["absolute"][2] == runs["delta"][2] > SCRIPT.index(("lift", 0))
+    # The recorded absolute action is a pose near the end-effector: within one step's reach of it.
+    positions = runs["absolute"][1][:, :3]
+    eef = runs["absolute"][0][:-1, 14:17]
+    assert np.linalg.norm(positions - eef, axis=1).max() <= 0.05 * np.sqrt(3) + 1e-5
+
+
+def test_an_unknown_action_mode_names_the_modes():
+    with pytest.raises(ValueError, match=r"\('delta', 'absolute'\)"):
+        LongSquareEnv(action_mode="abs")
 
 
 def test_the_simulated_robot_takes_the_state_mode_and_refuses_two_cameras():

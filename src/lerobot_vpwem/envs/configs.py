@@ -176,13 +176,15 @@ class LongSquareEnv(_TaskKnobsEnv):
     render_mode: str = "rgb_array"
     observation_height: int = 84
     observation_width: int = 84
+    # "delta": the OSC controller's input (7); "absolute": the end-effector pose to reach (10), see envs/long_square.py
+    action_mode: str = "delta"
     features_map: dict[str, str] = field(default_factory=_long_square_features_map)
 
     def __post_init__(self):
         check_obs_type(self.obs_type)
         self.features = _features(
             len(long_square.PROPRIO_NAMES),
-            len(long_square.ACTION_NAMES),
+            len(long_square.action_names(self.action_mode)),
             self.obs_type,
             self.observation_height,
             self.observation_width,

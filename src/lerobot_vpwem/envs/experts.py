@@ -2,6 +2,9 @@
 
 Noise is scaled by the magnitude of the clean action: plain Gaussian noise keeps an
 arm from ever coming to rest on its goal, whereas relative noise vanishes as the expert settles.
+An expert returns a motion command; an env whose policy action is something else (Long-Horizon Square's
+``action_mode="absolute"`` poses) declares the command's ``expert_action_space`` and converts the noisy
+command with ``action_from_expert``, so the noise stays relative to the motion, not to a position.
 """
 
 from __future__ import annotations
@@ -37,7 +40,11 @@ class NoisyExpert:
         self.rng = np.random.default_rng(seed)
 
     def __call__(self, env: gym.Env) -> np.ndarray:
-        action = self.expert(env)
-        noisy = action + self.noise * np.abs(action) * self.rng.standard_normal(action.shape)
-        space = env.action_space
-        return np.clip(noisy, space.low, space.high).astype(np.float32)
+        command = self.expert(env)
+        noisy = command + self.noise * np.abs(command) * self.rng.standard_normal(command.shape)
+        task = env.unwrapped
+        space = getattr(task, "expert_action_space", env.action_space)
+        noisy = np.clip(noisy, space.low, space.high)
+        if hasattr(task, "action_from_expert"):
+            noisy = task.action_from_expert(noisy)
+        return noisy.astype(np.float32)

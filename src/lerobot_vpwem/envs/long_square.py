@@ -30,9 +30,17 @@ fingers 2) and ``environment_state`` = the nut's position 3 and rotation 6, the 
 end-effector 3 and the nut's rotation in the end-effector's frame 6; ``pixels_agent_pos`` gives
 ``pixels`` = {``agentview``, ``eye_in_hand``} RGB images and the same ``agent_pos``.
 
-Actions are robosuite's default Panda controller (OSC pose, delta input): 3 position deltas, 3
-axis-angle rotation deltas (world frame, each scaled from [-1, 1] to 5 cm / 0.5 rad) and the gripper
-(-1 open, 1 close), at 20 Hz.
+Actions (``action_mode``) drive robosuite's default Panda controller (OSC pose, delta input) at 20 Hz:
+
+* ``delta``: the controller's own input, 3 position deltas and 3 axis-angle rotation deltas (world frame,
+  each scaled from [-1, 1] to 5 cm / 0.5 rad) and the gripper (-1 open, 1 close);
+* ``absolute``: the end-effector pose to move to, position 3 (world, m) and rotation 6 (two columns of its
+  matrix), and the gripper. Each step turns it into the delta command from the current pose (clipped to the
+  controller's 5 cm / 0.5 rad per step). A chunk of absolute targets executed open loop does not add up the
+  errors of its earlier steps, which a chunk of deltas does (Diffusion Policy's position-control finding).
+
+The scripted expert speaks the delta command (``expert_action_space``); ``action_from_expert`` turns its
+(noisy) command into this env's action, so both modes record the same motions.
 
 robosuite (``pip install -e ".[robosuite]"``) is imported only when an env is constructed.
 """
@@ -48,6 +56,10 @@ from gymnasium import spaces
 from lerobot_vpwem.envs.task_args import check_obs_type
 
 FPS = 20  # robosuite control_freq
+# OSC pose delta input: an action of 1 moves the goal 5 cm / turns it 0.5 rad (robosuite's output_max).
+POSITION_SCALE = 0.05
+ROTATION_SCALE = 0.5
+ACTION_MODES = ("delta", "absolute")
 EPISODE_LENGTH = 500  # the published long-history Square horizon; the expert needs ~300-400 steps
 # Peg centres (x, y) from robosuite's pegs_arena.xml: peg1 (square) and peg2 (round).
 PEGS_XY = np.array([[0.23, 0.1], [0.23, -0.1]])
@@ -90,7 +102,10 @@ ENV_STATE_NAMES = (
     + ["handle_to_eef_x", "handle_to_eef_y", "handle_to_eef_z"]
     + [f"nut_rot_in_eef_{i}" for i in range(6)]
 )
-ACTION_NAMES = ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]
+ACTION_NAMES = ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]  # the delta command (also the expert's)
+ABSOLUTE_ACTION_NAMES = ["x", "y", "z"] + [f"rot_{i}" for i in range(6)] + ["gripper"]
+# Bounds of an absolute action: positions well outside the Panda's reach, rotation columns and the gripper.
+ABSOLUTE_POSITION_BOUND = 2.0
 
 # The task's steps in order (``LongHorizonSquare.stage`` indexes them; "done" is success).
 STAGES = ("first_peg", "home", "lift", "target_peg", "done")
@@ -104,6 +119,25 @@ def camera_key(camera: str) -> str:
 def rotation_6d(matrix: np.ndarray) -> np.ndarray:
     """The first two columns of a rotation matrix, (3, 3) -> (6,): continuous, unlike quaternions."""
     return matrix[:, :2].T.reshape(6)
+
+
+def rotation_from_6d(columns: np.ndarray) -> np.ndarray:
+    """The rotation matrix nearest two (noisy) columns, (6,) -> (3, 3): Gram-Schmidt, third = cross."""
+    first, second = columns[:3], columns[3:]
+    first = first / max(np.linalg.norm(first), 1e-9)
+    second = second - first @ second * first
+    second = second / max(np.linalg.norm(second), 1e-9)
+    return np.stack([first, second, np.cross(first, second)], axis=1)
+
+
+def action_names(action_mode: str) -> list[str]:
+    check_action_mode(action_mode)
+    return list(ACTION_NAMES if action_mode == "delta" else ABSOLUTE_ACTION_NAMES)
+
+
+def check_action_mode(action_mode: str) -> None:
+    if action_mode not in ACTION_MODES:
+        raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {action_mode!r}")
 
 
 def target_peg_for(nut_start_xy: np.ndarray) -> int:
@@ -124,8 +158,10 @@ class LongHorizonSquare(gym.Env):
         render_mode: str | None = "rgb_array",
         observation_height: int = 84,
         observation_width: int = 84,
+        action_mode: str = "delta",
     ):
         check_obs_type(obs_type)
+        self.action_mode = action_mode
         if episode_length < 1:
             raise ValueError("episode_length must be >= 1")
         self.episode_length = episode_length
@@ -135,7 +171,7 @@ class LongHorizonSquare(gym.Env):
         self.observation_width = observation_width
         self.state_names = list(PROPRIO_NAMES)
         self.env_state_names = list(ENV_STATE_NAMES)
-        self.action_names = list(ACTION_NAMES)
+        self.action_names = action_names(action_mode)
         self.task = "LongHorizonSquare-v0"
         self.task_description = (
             "Put the square nut on the square peg, go home, then move it to the peg farther from where it started."
@@ -183,7 +219,12 @@ class LongHorizonSquare(gym.Env):
             image = spaces.Box(0, 255, (observation_height, observation_width, 3), np.uint8)
             obs_spaces["pixels"] = spaces.Dict({camera_key(c): image for c in CAMERAS})
         self.observation_space = spaces.Dict(obs_spaces)
-        self.action_space = spaces.Box(-1.0, 1.0, (len(ACTION_NAMES),), np.float32)
+        self.expert_action_space = spaces.Box(-1.0, 1.0, (len(ACTION_NAMES),), np.float32)
+        if action_mode == "delta":
+            self.action_space = self.expert_action_space
+        else:
+            high = np.r_[np.full(3, ABSOLUTE_POSITION_BOUND), np.ones(7)].astype(np.float32)
+            self.action_space = spaces.Box(-high, high, dtype=np.float32)
 
         self.t = 0
         self.stage = 0
@@ -282,8 +323,32 @@ class LongHorizonSquare(gym.Env):
         action[-1] = -1.0
         return action
 
+    def action_from_expert(self, command: np.ndarray) -> np.ndarray:
+        """The expert's delta command (7,) as this env's action: itself, or (absolute) the pose it moves to."""
+        if self.action_mode == "delta":
+            return command
+        from scipy.spatial.transform import Rotation  # a robosuite dependency, not a base one
+
+        position = self.eef_position + POSITION_SCALE * command[:3]
+        rotation = Rotation.from_rotvec(ROTATION_SCALE * command[3:6]).as_matrix() @ self.eef_rotation
+        return np.r_[position, rotation_6d(rotation), command[6]].astype(np.float32)
+
+    def _delta_command(self, action: np.ndarray) -> np.ndarray:
+        """An absolute action (10,) as the controller's delta command (7,) from the current pose."""
+        from scipy.spatial.transform import Rotation
+
+        rotation = rotation_from_6d(action[3:9]) @ self.eef_rotation.T
+        return np.r_[
+            (action[:3] - self.eef_position) / POSITION_SCALE,
+            Rotation.from_matrix(rotation).as_rotvec() / ROTATION_SCALE,
+            action[9],
+        ]
+
     def step(self, action):
-        action = np.clip(np.asarray(action, dtype=np.float64).reshape(len(ACTION_NAMES)), -1.0, 1.0)
+        space = self.action_space
+        action = np.clip(np.asarray(action, dtype=np.float64).reshape(space.shape), space.low, space.high)
+        if self.action_mode == "absolute":
+            action = np.clip(self._delta_command(action), -1.0, 1.0)
         raw = self._sim_env.step(action)[0]
         self.t += 1
         failed = self._advance_stage()

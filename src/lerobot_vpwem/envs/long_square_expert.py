@@ -15,10 +15,16 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-from lerobot_vpwem.envs.long_square import FIRST_PEG, HOME, NUT_CLEAR_Z, PEG_TOP_Z, PEGS_XY
+from lerobot_vpwem.envs.long_square import (
+    FIRST_PEG,
+    HOME,
+    NUT_CLEAR_Z,
+    PEG_TOP_Z,
+    PEGS_XY,
+    POSITION_SCALE,
+    ROTATION_SCALE,
+)
 
-POSITION_SCALE = 0.05  # OSC delta input: action 1 = 5 cm
-ROTATION_SCALE = 0.5  # action 1 = 0.5 rad
 # OSC lags its goal by ~1 cm near the table's far edge; a gain above 1 commands past the waypoint to close it.
 POSITION_GAIN = 2.0
 CARRY_Z = NUT_CLEAR_Z + 0.04  # end-effector height while carrying (nut bottom ~3 cm above the peg tops)
@@ -97,7 +103,8 @@ def _grasp_yaw(e) -> float:
 
 
 def long_square_expert(env: gym.Env) -> np.ndarray:
-    """Clean expert action for the current step of a (possibly wrapped) ``LongHorizonSquare`` env."""
+    """Clean expert command (the OSC delta input, in either ``action_mode``) for the current step of a
+    (possibly wrapped) ``LongHorizonSquare`` env."""
     e = env.unwrapped
     if e.expert_state is None:
         e.expert_state = ExpertState(grasp_yaw=_grasp_yaw(e))
