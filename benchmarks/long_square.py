@@ -12,7 +12,8 @@ episodes are too short to finish, keeps every episode).
 Every run is ``lerobot-vpwem-train`` (the same losses as ``lerobot-train``, faster here; ``--trainer`` picks
 another) then ``lerobot-eval`` on env seeds disjoint from the demos'.
 
-    python benchmarks/long_square.py                         # quick budget, 3 seeds, all rows
+    python benchmarks/long_square.py                         # quick budget, 3 seeds, all rows, lhsq_absolute
+    python benchmarks/long_square.py --tasks lhsq            # the same with the controller's delta actions
     python benchmarks/long_square.py --variants "DP-VPWEM" --seeds 1
 
 Writes ``--out`` (default ``outputs/bench_long_square``): results.json (every run), summary.json, results.md
@@ -69,6 +70,9 @@ BENCHMARK = runner.Benchmark(
     base_flags=BASE_FLAGS,
     chance=None,
     trainer="lerobot-vpwem-train",
+    # Absolute poses: with the same 50 demos and 6000 steps the memory-off DP puts the nut on the first peg in 6
+    # of 20 episodes, against 0 of 20 with delta actions (docs/results/long_square.md).
+    default_tasks=("lhsq_absolute",),
 )
 
 

@@ -100,11 +100,18 @@ class Budget:
 
 
 def parse_args(
-    description: str, budgets: dict[str, Budget], tasks: dict[str, Task], default_out: str, trainer: str = "lerobot-train"
+    description: str,
+    budgets: dict[str, Budget],
+    tasks: dict[str, Task],
+    default_out: str,
+    trainer: str = "lerobot-train",
+    default_tasks: tuple[str, ...] | None = None,
 ):
     parser = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--budget", choices=sorted(budgets), default="quick")
-    parser.add_argument("--tasks", default=",".join(tasks), help=f"comma-separated subset of {','.join(tasks)}")
+    parser.add_argument(
+        "--tasks", default=",".join(default_tasks or tasks), help=f"comma-separated subset of {','.join(tasks)}"
+    )
     parser.add_argument("--variants", default=None, help="comma-separated variant names (default: all)")
     parser.add_argument("--seeds", default=None, help="comma-separated training seeds (default: the budget's)")
     parser.add_argument("--steps", type=int, default=None, help="override the budget's training steps")
@@ -159,8 +166,10 @@ def run(
     ``after_eval(checkpoint, task)`` adds its entries to each run's record (e.g. a memory probe)."""
     budget: Budget = args.budget_spec
     out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
     results_file = ResultsFile(out)
+    if args.report_only and not results_file.path.exists():
+        raise SystemExit(f"{results_file.path} does not exist: no recorded run to report (drop --report-only to run them)")
+    out.mkdir(parents=True, exist_ok=True)
     selected = [replace(tasks[name], env={**tasks[name].env, **budget.env}) for name in args.tasks.split(",")]
     wanted = set(args.variants.split(",")) if args.variants else None
     known = {variant.name for task in selected for variant in variants[task.name]}
@@ -232,16 +241,18 @@ def run(
         if not args.keep_checkpoints:
             for stage in ("stage1", "train"):  # keep logs, not weights
                 shutil.rmtree(run_dir / stage / "checkpoints", ignore_errors=True)
+    # The report's setup is this command's selection; a report-only command is spelled as the one that runs
+    # (or finds finished) the reported runs, and changes nothing on disk.
+    setup = {
+        "command": "python " + " ".join(arg for arg in sys.argv if arg != "--report-only"),
+        "budget": asdict(budget),
+        "machine": machine(),
+        "eval_env_seeds": f"{EVAL_SEED}..{EVAL_SEED + budget.eval_episodes - 1}",
+    }
+    if args.report_only:
+        return {**results_file.read(), "setup": setup}
     with results_file.update() as results:
-        if args.report_only:
-            return results  # the setup stays that of the last command that ran something
-        results["setup"] = {
-            "command": "python " + " ".join(sys.argv),
-            "budget": asdict(budget),
-            "machine": machine(),
-            "eval_env_seeds": f"{EVAL_SEED}..{EVAL_SEED + budget.eval_episodes - 1}",
-            "wall_s_last_invocation": round(time.time() - start, 1),
-        }
+        results["setup"] = {**setup, "wall_s_last_invocation": round(time.time() - start, 1)}
     return results
 
 
@@ -463,12 +474,14 @@ class Benchmark:
     chance: float | None = None
     after_eval: Callable[[Path, Task], dict] | None = None  # see run()
     trainer: str = "lerobot-train"  # default of --trainer
+    default_tasks: tuple[str, ...] | None = None  # default of --tasks (None: every task)
 
 
 def main(benchmark: Benchmark) -> tuple[argparse.Namespace, list[dict]]:
     """Parse the command line, run what is missing, write and print the report. Returns (args, summary)."""
     args = parse_args(
-        benchmark.description, benchmark.budgets, benchmark.tasks, benchmark.default_out, benchmark.trainer
+        benchmark.description, benchmark.budgets, benchmark.tasks, benchmark.default_out, benchmark.trainer,
+        benchmark.default_tasks,
     )
     results = run(
         args, benchmark.tasks, benchmark.variants, benchmark.base_flags, benchmark.title, benchmark.after_eval

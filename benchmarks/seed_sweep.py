@@ -18,14 +18,13 @@ step (two probe rollouts per run). A run that failed to use its memory shows cha
 
 Writes ``--out`` (default ``outputs/seed_sweep``): results.json (every run with its probe numbers), results.md,
 summary.json and success.png (this invocation's selection), and hypotheses.md (every run in results.json, per
-hypothesis and per run); reruns skip finished runs, ``--report-only`` only rewrites hypotheses.md.
+hypothesis and per run); reruns skip finished runs, ``--report-only`` writes the reports of the recorded runs and trains nothing.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import argparse
 import json
 from dataclasses import replace
 
@@ -217,15 +216,10 @@ BENCHMARK = runner.Benchmark(
 
 
 def main() -> None:
-    pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--report-only", action="store_true", help="write hypotheses.md from results.json, train nothing")
-    pre.add_argument("--out", type=Path, default=Path(BENCHMARK.default_out))
-    known, _ = pre.parse_known_args()
-    if not known.report_only:
-        runner.main(BENCHMARK)
-    runs = json.loads((known.out / "results.json").read_text())["runs"]
+    args, _ = runner.main(BENCHMARK)  # --report-only: the report of the recorded runs, nothing trained
+    runs = json.loads((args.out / "results.json").read_text())["runs"]
     text = hypothesis_table(runs) + "\n" + per_run_table(runs) + "\n" + targets_table(runs)
-    (known.out / "hypotheses.md").write_text(text)
+    (args.out / "hypotheses.md").write_text(text)
     print(text)
 
 

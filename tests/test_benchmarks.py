@@ -325,7 +325,8 @@ def test_baselines_benchmark_trains_lerobot_diffusion_and_long_context_dp_on_the
 def test_long_square_benchmark_runs_end_to_end_on_short_episodes(tmp_path):
     assert [v.name for v in long_square.VARIANTS["lhsq"]] == ["DP-VPWEM", "DP (memory off)", "DP-PTP (L=8)"]
     summary = _benchmark("long_square.py", tmp_path, "--variants", "DP-PTP (L=8)")
-    assert [r["variant"] for r in summary["rows"]] == ["DP-PTP (L=8)"]
+    # The default task: absolute end-effector poses, through lerobot-train and lerobot-eval.
+    assert [(r["task"], r["variant"]) for r in summary["rows"]] == [("lhsq_absolute", "DP-PTP (L=8)")]
     (run,) = json.loads((tmp_path / "results.json").read_text())["runs"]
     assert run["trainer"] == "lerobot-vpwem-train" and "--policy.ptp_num_samples=4" in run["flags"]
     assert "--policy.n_action_steps=8" in run["flags"] and "--policy.n_action_steps=1" not in run["flags"]
@@ -370,19 +371,29 @@ def test_report_only_reports_the_recorded_runs_and_trains_nothing(tmp_path, monk
 
     monkeypatch.setattr(runner, "collect_dataset", refuse)
     monkeypatch.setattr(runner, "lerobot_train", refuse)
+    argv = ["mikasa_memory.py", "--budget", "smoke", "--tasks", "stock", "--out", str(tmp_path / "bench"),
+            "--variants", "DP-VPWEM,DP (memory off)", "--seeds", "1,2", "--report-only"]
+    monkeypatch.setattr(runner.sys, "argv", argv)
+    with pytest.raises(SystemExit, match="results.json does not exist"):  # e.g. a mistyped --out
+        runner.main(mikasa_memory.BENCHMARK)
+    assert not (tmp_path / "bench").exists()
+
     budget = mikasa_memory.BUDGETS["smoke"]
-    dataset = str(runner._dataset_root(mikasa_memory.TASKS["stock"], budget, tmp_path))
-    recorded = {"task": "stock", "variant": "DP (memory off)", "seed": 1, "steps": budget.steps, "success": 0.5,
-                "dataset": dataset}
-    runner.ResultsFile(tmp_path).add_run(recorded)
-    setup = json.loads((tmp_path / "results.json").read_text()).get("setup")
-    args = runner.argparse.Namespace(
-        budget_spec=budget, out=tmp_path, tasks="stock", variants="DP-VPWEM,DP (memory off)", report_only=True
-    )
-    results = runner.run(args, mikasa_memory.TASKS, mikasa_memory.VARIANTS, mikasa_memory.BASE_FLAGS, "t")
-    assert results["runs"] == [recorded] and results.get("setup") == setup
-    assert f"stock DP-VPWEM seed 1 at {budget.steps} steps is not recorded" in capsys.readouterr().out
-    assert not (tmp_path / "data").exists()
+    dataset = str(runner._dataset_root(mikasa_memory.TASKS["stock"], budget, tmp_path / "bench"))
+    for seed, success in ((1, 0.5), (2, 0.7)):  # recorded by a runner that has not written its setup yet
+        runner.ResultsFile(tmp_path / "bench").add_run(
+            {"task": "stock", "variant": "DP (memory off)", "seed": seed, "steps": budget.steps, "success": success,
+             "successes": [success > 0.6], "dataset": dataset, "eval_episodes": 2, "train_s": 1.0, "eval_s": 1.0,
+             "max_reward_mean": success}
+        )
+    on_disk = (tmp_path / "bench" / "results.json").read_text()
+    _, summary = runner.main(mikasa_memory.BENCHMARK)
+    assert (tmp_path / "bench" / "results.json").read_text() == on_disk  # nothing recorded changed
+    assert [(row["variant"], row["per_seed"]) for row in summary] == [("DP (memory off)", [0.5, 0.7])]
+    printed = capsys.readouterr().out
+    assert f"stock DP-VPWEM seed 1 at {budget.steps} steps is not recorded" in printed
+    assert "training seeds [1, 2]" in printed and "--report-only" not in (tmp_path / "bench" / "results.md").read_text()
+    assert not (tmp_path / "bench" / "data").exists()
 
 
 def test_a_variant_name_that_variants_could_not_select_is_refused():

@@ -201,22 +201,52 @@ def test_absolute_actions_make_the_same_motion_as_the_expert_s_delta_commands(en
     assert absolute.action_names == ABSOLUTE_ACTION_NAMES and env.action_names == ACTION_NAMES
     assert absolute.action_space.shape == (10,) and absolute.expert_action_space == env.action_space
     runs = {}
-    for mode, task in (("delta", env), ("absolute", absolute)):
-        expert = NoisyExpert(long_square_expert, DEFAULT_NOISE["long_square"], seed=5)
-        obs, _ = task.reset(seed=5)
-        states, actions = [features(obs)], []
-        for _ in range(120):  # past the first grasp and lift
-            actions.append(expert(task))
-            obs, *_ = task.step(actions[-1])
-            states.append(features(obs))
-        runs[mode] = np.array(states), np.array(actions), task.expert_state.index
-    absolute.close()
+    try:
+        for mode, task in (("delta", env), ("absolute", absolute)):
+            expert = NoisyExpert(long_square_expert, DEFAULT_NOISE["long_square"], seed=5)
+            obs, _ = task.reset(seed=5)
+            states, actions = [features(obs)], []
+            for _ in range(120):  # past the first grasp and lift
+                actions.append(expert(task))
+                obs, *_ = task.step(actions[-1])
+                states.append(features(obs))
+            runs[mode] = np.array(states), np.array(actions), task.expert_state.index
+    finally:
+        absolute.close()
     np.testing.assert_allclose(runs["absolute"][0], runs["delta"][0], atol=1e-4)
     assert runs["absolute"][2] == runs["delta"][2] > SCRIPT.index(("lift", 0))
     # The recorded absolute action is a pose near the end-effector: within one step's reach of it.
     positions = runs["absolute"][1][:, :3]
     eef = runs["absolute"][0][:-1, 14:17]
     assert np.linalg.norm(positions - eef, axis=1).max() <= 0.05 * np.sqrt(3) + 1e-5
+
+
+def test_the_arm_reaches_and_holds_an_absolute_pose_and_long_moves_keep_their_direction():
+    from scipy.spatial.transform import Rotation
+
+    env = LongHorizonSquare(action_mode="absolute", render_mode=None)
+    try:
+        env.reset(seed=2)
+        start = env.eef_position
+        turn = Rotation.from_rotvec([0.0, 0.0, 0.3]).as_matrix()
+        goal_position, goal_rotation = start + [0.04, -0.03, 0.03], turn @ env.eef_rotation
+        goal = np.r_[goal_position, rotation_6d(goal_rotation), -1.0].astype(np.float32)
+        for _ in range(40):
+            env.step(goal)
+        assert np.linalg.norm(env.eef_position - goal_position) < 0.01
+        angle = np.linalg.norm(Rotation.from_matrix(goal_rotation @ env.eef_rotation.T).as_rotvec())
+        assert angle < np.deg2rad(3)
+
+        far = np.r_[env.eef_position + [0.3, -0.2, 0.1], rotation_6d(env.eef_rotation), -1.0]
+        command = env._delta_command(far)
+        np.testing.assert_allclose(command[:3], np.array([0.3, -0.2, 0.1]) / 0.3, atol=1e-5)  # shortened, not bent
+        assert np.abs(command[3:6]).max() < 1e-5  # the rotation held
+        degenerate = np.r_[env.eef_position, np.zeros(6), -1.0]  # columns that span no plane: the rotation held
+        assert np.abs(env._delta_command(degenerate)[3:6]).max() < 1e-9
+        with pytest.raises(ValueError, match="span no plane"):
+            rotation_from_6d(np.r_[1.0, 0.0, 0.0, 2.0, 0.0, 0.0])
+    finally:
+        env.close()
 
 
 def test_an_unknown_action_mode_names_the_modes():

@@ -166,7 +166,8 @@ class LongSquareEnv(_TaskKnobsEnv):
 
     ``agent_pos`` mode gives proprio (``observation.state``) and the nut's pose and its pose relative to the
     gripper (``observation.environment_state``, 18); ``pixels_agent_pos`` gives the ``agentview`` and ``eye_in_hand``
-    cameras (``observation.images.<camera>``) and proprio. Needs ``pip install -e ".[robosuite]"``.
+    cameras (``observation.images.<camera>``) and proprio. ``action_mode``: ``delta`` (the controller's input, 7)
+    or ``absolute`` (the end-effector pose to reach, 10). Needs ``pip install -e ".[robosuite]"``.
     """
 
     task: str | None = "LongHorizonSquare-v0"

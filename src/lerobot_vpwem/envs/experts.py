@@ -32,7 +32,9 @@ DEFAULT_NOISE: dict[str, float] = {"cue_recall": 0.0, "reacher_memory": 0.1, "mi
 
 
 class NoisyExpert:
-    """Wrap a clean expert: ``a + noise * |a| * N(0, 1)``, clipped to the action space."""
+    """Wrap a clean expert: ``a + noise * |a| * N(0, 1)``, clipped to the command's space, then (where the env
+    converts commands) the env's action. ``env.unwrapped`` declares both: a wrapper that changed the action
+    space would be bypassed."""
 
     def __init__(self, expert: Expert, noise: float, seed: int | None = None):
         self.expert = expert

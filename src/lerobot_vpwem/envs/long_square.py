@@ -35,8 +35,8 @@ Actions (``action_mode``) drive robosuite's default Panda controller (OSC pose, 
 * ``delta``: the controller's own input, 3 position deltas and 3 axis-angle rotation deltas (world frame,
   each scaled from [-1, 1] to 5 cm / 0.5 rad) and the gripper (-1 open, 1 close);
 * ``absolute``: the end-effector pose to move to, position 3 (world, m) and rotation 6 (two columns of its
-  matrix), and the gripper. Each step turns it into the delta command from the current pose (clipped to the
-  controller's 5 cm / 0.5 rad per step). A chunk of absolute targets executed open loop does not add up the
+  matrix), and the gripper. Each step turns it into the delta command from the current pose (a move beyond the
+  controller's input range, 5 cm / 0.5 rad per axis and step, is shortened, keeping its direction). A chunk of absolute targets executed open loop does not add up the
   errors of its earlier steps, which a chunk of deltas does (Diffusion Policy's position-control finding).
 
 The scripted expert speaks the delta command (``expert_action_space``); ``action_from_expert`` turns its
@@ -121,13 +121,25 @@ def rotation_6d(matrix: np.ndarray) -> np.ndarray:
     return matrix[:, :2].T.reshape(6)
 
 
-def rotation_from_6d(columns: np.ndarray) -> np.ndarray:
-    """The rotation matrix nearest two (noisy) columns, (6,) -> (3, 3): Gram-Schmidt, third = cross."""
+def rotation_from_6d(columns: np.ndarray, degenerate: np.ndarray | None = None) -> np.ndarray:
+    """The rotation whose first two columns are nearest two (noisy) columns, (6,) -> (3, 3): Gram-Schmidt,
+    third = cross. Columns that span no plane (a zero or two parallel ones) give ``degenerate`` (required then)."""
     first, second = columns[:3], columns[3:]
-    first = first / max(np.linalg.norm(first), 1e-9)
+    first = first / max(np.linalg.norm(first), 1e-12)
     second = second - first @ second * first
-    second = second / max(np.linalg.norm(second), 1e-9)
+    norm = np.linalg.norm(second)
+    if norm < 1e-6 or np.linalg.norm(first) < 0.5:
+        if degenerate is None:
+            raise ValueError(f"rotation columns {columns} span no plane")
+        return degenerate
+    second = second / norm
     return np.stack([first, second, np.cross(first, second)], axis=1)
+
+
+def _shortened(command: np.ndarray) -> np.ndarray:
+    """A 3-vector command scaled into [-1, 1] as a whole: a long move keeps its direction (clipping each axis
+    would bend it)."""
+    return command / max(1.0, float(np.abs(command).max()))
 
 
 def action_names(action_mode: str) -> list[str]:
@@ -334,13 +346,15 @@ class LongHorizonSquare(gym.Env):
         return np.r_[position, rotation_6d(rotation), command[6]].astype(np.float32)
 
     def _delta_command(self, action: np.ndarray) -> np.ndarray:
-        """An absolute action (10,) as the controller's delta command (7,) from the current pose."""
+        """An absolute action (10,) as the controller's delta command (7,) from the current pose; rotation
+        columns that span no plane keep the current rotation."""
         from scipy.spatial.transform import Rotation
 
-        rotation = rotation_from_6d(action[3:9]) @ self.eef_rotation.T
+        current = self.eef_rotation
+        rotation = rotation_from_6d(action[3:9], degenerate=current) @ current.T
         return np.r_[
-            (action[:3] - self.eef_position) / POSITION_SCALE,
-            Rotation.from_matrix(rotation).as_rotvec() / ROTATION_SCALE,
+            _shortened((action[:3] - self.eef_position) / POSITION_SCALE),
+            _shortened(Rotation.from_matrix(rotation).as_rotvec() / ROTATION_SCALE),
             action[9],
         ]
 
@@ -348,7 +362,7 @@ class LongHorizonSquare(gym.Env):
         space = self.action_space
         action = np.clip(np.asarray(action, dtype=np.float64).reshape(space.shape), space.low, space.high)
         if self.action_mode == "absolute":
-            action = np.clip(self._delta_command(action), -1.0, 1.0)
+            action = self._delta_command(action)
         raw = self._sim_env.step(action)[0]
         self.t += 1
         failed = self._advance_stage()
