@@ -639,6 +639,14 @@ def test_seed_sweep_trains_a_two_stage_run_in_memory_and_probes_it(tmp_path):
     summary_row, run_row = (line for line in hypotheses.splitlines() if line.startswith("| cue_recall_delay38 | DP (memory off) | 4 | 1 | "))
     assert summary_row.endswith("| - |")  # no cue shift without episodic memory
     assert run_row.endswith("| - | - | - | - |")  # nothing probed: accuracy, shift, hold-still, shift over the delay
+    (tmp_path / "hypotheses.md").unlink()
+    recorded = (tmp_path / "results.json").read_text()
+    again = _benchmark(  # the reports again from what is recorded: nothing trained, nothing recorded changes
+        "seed_sweep.py", tmp_path, "--tasks", "cue_recall_delay38", "--variants", "DP (memory off),DP-VPWEM two-stage",
+        "--report-only",
+    )
+    assert again["rows"] == summary["rows"] and (tmp_path / "hypotheses.md").read_text() == hypotheses
+    assert (tmp_path / "results.json").read_text() == recorded
 
 
 # --- mikasa_outcomes.py: how MIKASA episodes end ----------------------------------------------------------
