@@ -125,14 +125,16 @@ def rotation_from_6d(columns: np.ndarray, degenerate: np.ndarray | None = None) 
     """The rotation whose first two columns are nearest two (noisy) columns, (6,) -> (3, 3): Gram-Schmidt,
     third = cross. Columns that span no plane (a zero or two parallel ones) give ``degenerate`` (required then)."""
     first, second = columns[:3], columns[3:]
-    first = first / max(np.linalg.norm(first), 1e-12)
-    second = second - first @ second * first
-    norm = np.linalg.norm(second)
-    if norm < 1e-6 or np.linalg.norm(first) < 0.5:
+    first_norm = np.linalg.norm(first)
+    if first_norm >= 1e-12:
+        first = first / first_norm
+        second = second - first @ second * first
+    second_norm = np.linalg.norm(second)
+    if first_norm < 1e-12 or second_norm < 1e-6:
         if degenerate is None:
             raise ValueError(f"rotation columns {columns} span no plane")
         return degenerate
-    second = second / norm
+    second = second / second_norm
     return np.stack([first, second, np.cross(first, second)], axis=1)
 
 
