@@ -11,6 +11,8 @@ backward, clipping, the optimiser step and the EMA update are what ``update_poli
     python benchmarks/profile_step.py --config aloha_end_to_end --steps 3
     python benchmarks/profile_step.py --in-memory --config mikasa_stock  # batches from InMemoryLeRobotDataset
     python benchmarks/profile_step.py --config mikasa_stock --flags "--policy.compressor_bptt_pushes=20"
+    python benchmarks/profile_step.py --in-memory --results outputs/bench_long_square_abs/results.json \
+        --run "lhsq_absolute/DP-VPWEM"                                   # a run a benchmark recorded
 
 Prints a table and writes ``--out`` (default ``outputs/profile_step``)/<``--name``, default the config>.{json,md}.
 """
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import shlex
 import statistics
 import sys
@@ -63,6 +66,18 @@ def preset(name: str, out: Path) -> tuple[list[str], int]:
     raise SystemExit(f"unknown --config {name!r}; presets: {[*train_speed.CONFIGS, 'aloha_end_to_end']}")
 
 
+def recorded_run(results: Path, run: str) -> tuple[list[str], int]:
+    """lerobot-train flags (dataset + policy) and batch size of the run ``TASK/VARIANT`` a benchmark's
+    ``results.json`` recorded (its first seed: the seeds share them)."""
+    task, _, variant = run.partition("/")
+    runs = [r for r in json.loads(results.read_text())["runs"] if r["task"] == task and r["variant"] == variant]
+    if not runs:
+        recorded = sorted({f"{r['task']}/{r['variant']}" for r in json.loads(results.read_text())["runs"]})
+        raise SystemExit(f"{results} records no run {run!r}; pass --run as one of {recorded}")
+    dataset = runs[0]["dataset"]
+    return [f"--dataset.repo_id=local/{Path(dataset).name}", f"--dataset.root={dataset}", *runs[0]["flags"]], runs[0]["batch_size"]
+
+
 def main() -> None:
     from lerobot.configs.train import TrainPipelineConfig
     from lerobot.datasets import EpisodeAwareSampler
@@ -75,6 +90,8 @@ def main() -> None:
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", default="mikasa_stock")
+    parser.add_argument("--results", type=Path, help="a benchmark's results.json: profile one of its runs, not a preset")
+    parser.add_argument("--run", help="TASK/VARIANT of the --results run to profile")
     parser.add_argument("--steps", type=int, default=10, help="profiled steps (after 2 warm-up steps)")
     parser.add_argument("--in-memory", action="store_true")
     parser.add_argument("--out", type=Path, default=Path("outputs/profile_step"))
@@ -83,7 +100,9 @@ def main() -> None:
     parser.add_argument("--top", type=int, default=0, help="also print the N operators with most self CPU time")
     args = parser.parse_args()
     register_third_party_plugins()
-    flags, batch_size = preset(args.config, args.out)
+    if (args.results is None) != (args.run is None):
+        raise SystemExit("--results and --run go together: the results.json and the TASK/VARIANT of one of its runs")
+    flags, batch_size = recorded_run(args.results, args.run) if args.results else preset(args.config, args.out)
     flags = [*flags, *shlex.split(args.flags)]
     cfg = draccus.parse(
         TrainPipelineConfig,
@@ -138,9 +157,10 @@ def main() -> None:
     ]
     text = "\n".join(lines)
     args.out.mkdir(parents=True, exist_ok=True)
-    slug = args.name or args.config + ("_in_memory" if args.in_memory else "")
+    config = args.run or args.config
+    slug = args.name or re.sub(r"[^A-Za-z0-9]+", "_", config).strip("_").lower() + ("_in_memory" if args.in_memory else "")
     (args.out / f"{slug}.md").write_text(text + "\n")
-    (args.out / f"{slug}.json").write_text(json.dumps({"config": args.config, "flags": flags, "mean": mean, "steps": rows}, indent=1))
+    (args.out / f"{slug}.json").write_text(json.dumps({"config": config, "flags": flags, "mean": mean, "steps": rows}, indent=1))
     print(text)
     if args.top:  # the last profiled step's operators: what the regions above spend their time on
         print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=args.top))

@@ -756,3 +756,20 @@ def test_the_sweep_report_counts_the_demos_and_evaluation_episodes_of_each_targe
     demos = " / ".join(map(str, expected_demos))
     assert rows == [f"| cue_recall_delay38 (cue_recall_delay38_6, 50 evaluation episodes) | {demos} | "
                     f"{' / '.join(map(str, evaluation))} |"]
+
+
+def test_profile_step_reads_the_flags_of_a_recorded_run_and_names_the_recorded_ones(tmp_path):
+    import profile_step
+
+    runs = [
+        {"task": "lhsq", "variant": "DP-VPWEM", "dataset": "/data/lhsq_50", "flags": ["--policy.dim_model=128"],
+         "batch_size": 32, "seed": seed}
+        for seed in (1, 2)
+    ]
+    results = tmp_path / "results.json"
+    results.write_text(json.dumps({"runs": runs}))
+    flags, batch_size = profile_step.recorded_run(results, "lhsq/DP-VPWEM")
+    assert flags == ["--dataset.repo_id=local/lhsq_50", "--dataset.root=/data/lhsq_50", "--policy.dim_model=128"]
+    assert batch_size == 32
+    with pytest.raises(SystemExit, match=r"pass --run as one of \['lhsq/DP-VPWEM'\]"):
+        profile_step.recorded_run(results, "lhsq/DP (memory off)")

@@ -111,6 +111,34 @@ def test_sequence_forward_matches_step_by_step_pushes_with_right_aligned_padding
         compressor(frames, timesteps, valid.flip(1))
 
 
+@pytest.mark.parametrize("bptt", [0, 3, 20])
+def test_rows_starting_at_different_slots_get_what_each_row_gets_alone(bptt):
+    """The training forward computes each pass on the rows that push only (rows reordered by their first push):
+    every row's memory and the gradients to its frames and to the weights are those of the row pushed alone."""
+    compressor = make_compressor(carry=True, gate_timescale=6, full_first_write=True)
+    torch.nn.init.normal_(compressor.write_gate.weight, std=0.3)
+    starts, n_frames = [3, 0, 9, 0, 5, 9], 9  # unordered, ties, and rows without any push
+    frames = torch.randn(len(starts), n_frames, DIM, requires_grad=True)
+    timesteps = torch.arange(n_frames).expand(len(starts), -1) * 2
+    valid = torch.arange(n_frames)[None, :] >= torch.tensor(starts)[:, None]
+    memory = compressor(frames, timesteps, valid, bptt_pushes=bptt)
+    weights = torch.randn_like(memory)
+    (memory * weights).sum().backward()
+    batch_grad = compressor.queries.grad.clone()
+    alone_grad = torch.zeros_like(batch_grad)
+    for row, start in enumerate(starts):
+        compressor.zero_grad()
+        row_frames = frames[row : row + 1, start:].detach().requires_grad_(True)
+        alone = compressor(row_frames, timesteps[row : row + 1, start:], valid[row : row + 1, start:], bptt_pushes=bptt)
+        torch.testing.assert_close(memory[row], alone[0])
+        (alone * weights[row : row + 1]).sum().backward()
+        if start < n_frames:
+            torch.testing.assert_close(frames.grad[row, start:], row_frames.grad[0])
+        assert frames.grad[row, :start].abs().sum() == 0
+        alone_grad += compressor.queries.grad
+    torch.testing.assert_close(batch_grad, alone_grad)
+
+
 def test_no_push_rows_get_the_empty_memory():
     compressor = make_compressor()
     valid = torch.tensor([[False, False], [True, True]])

@@ -72,6 +72,15 @@ class CompressorState:
         fields = self._ROW_DIMS.items()
         return CompressorState(**{name: getattr(self, name).index_select(dim, index) for name, dim in fields})
 
+    def head(self, n_rows: int) -> CompressorState:
+        """The state of the first ``n_rows`` rows (views, no copy)."""
+        return CompressorState(**{name: getattr(self, name).narrow(dim, 0, n_rows) for name, dim in self._ROW_DIMS.items()})
+
+    def concat(self, other: CompressorState) -> CompressorState:
+        """This state's rows followed by ``other``'s."""
+        fields = self._ROW_DIMS.items()
+        return CompressorState(**{name: torch.cat([getattr(self, name), getattr(other, name)], dim) for name, dim in fields})
+
     def with_rows(self, index: Tensor, rows: CompressorState) -> CompressorState:
         """This state with rows ``index`` (K,) replaced by ``rows`` (a state of K rows)."""
         fields = self._ROW_DIMS.items()
@@ -80,16 +89,21 @@ class CompressorState:
         )
 
 
-def fifo_append(cache: Tensor, valid: Tensor, entry: Tensor, mask: Tensor, slot_dim: int = 1) -> tuple[Tensor, Tensor]:
+def fifo_append(
+    cache: Tensor, valid: Tensor, entry: Tensor, mask: Tensor | None, slot_dim: int = 1
+) -> tuple[Tensor, Tensor]:
     """Append ``entry`` as the newest slot of ``cache`` for rows in ``mask``, evicting the oldest slot.
 
     cache: (..., B, S, ...) with the slot axis at ``slot_dim``; valid: (B, S); entry: cache without the slot
-    axis; mask: (B,) bool. Returns the new (cache, valid); rows outside ``mask`` are unchanged.
+    axis; mask: (B,) bool, or None for every row. Returns the new (cache, valid); rows outside ``mask`` are
+    unchanged.
     """
     shifted = torch.cat([cache.narrow(slot_dim, 1, cache.shape[slot_dim] - 1), entry.unsqueeze(slot_dim)], slot_dim)
+    new_valid = torch.cat([valid[:, 1:], torch.ones_like(valid[:, :1])], dim=1)
+    if mask is None:
+        return shifted, new_valid
     row_dim = slot_dim - 1
     row_mask = mask.view((1,) * row_dim + (-1,) + (1,) * (cache.dim() - row_dim - 1))
-    new_valid = torch.cat([valid[:, 1:], torch.ones_like(valid[:, :1])], dim=1)
     return torch.where(row_mask, shifted, cache), torch.where(mask[:, None], new_valid, valid)
 
 
@@ -236,18 +250,24 @@ class ContextualMemoryCompressor(nn.Module):
         return content + self.time_embedding(timesteps.float()).to(frames.dtype)
 
     def push(
-        self, state: CompressorState, frames: Tensor, timesteps: Tensor, mask: Tensor, keep_graph: bool = False
+        self, state: CompressorState, frames: Tensor, timesteps: Tensor, mask: Tensor | None, keep_graph: bool = False
     ) -> CompressorState:
         """Push one frame per row. frames (B, D) working-memory embeddings leaving the window; timesteps (B,)
-        their episode frame index; mask (B,) bool selects the rows that push. ``keep_graph`` (training only)
+        their episode frame index; mask (B,) bool selects the rows that push (None: every row). ``keep_graph`` (training only)
         caches the blocks' outputs and the pushed frame without detaching them, so a later loss reaches this
         pass's weights and, when ``frames`` require grad, the encoder that produced them. The pass reads the
         older entries through the state's projections (no graph to the weights unless :meth:`reproject` gave
         them one)."""
         stamped = self.stamp(frames, timesteps)
+        return self._push_stamped(state, stamped, self.frame_kv(stamped), mask, keep_graph)
+
+    def _push_stamped(
+        self, state: CompressorState, stamped: Tensor, stamped_kv: Tensor, mask: Tensor | None, keep_graph: bool
+    ) -> CompressorState:
+        """:meth:`push` of frames already stamped (B, D) and projected to every block's keys | values (N, B, 2D)."""
         stamped = stamped if keep_graph else stamped.detach()
         obs_cache, obs_valid = fifo_append(state.obs_cache, state.obs_valid, stamped, mask)
-        frame_kv, _ = fifo_append(state.frame_kv, state.obs_valid, self.frame_kv(stamped), mask, slot_dim=2)
+        frame_kv, _ = fifo_append(state.frame_kv, state.obs_valid, stamped_kv, mask, slot_dim=2)
         cached, memory = self._pass(
             frame_kv, obs_valid, state.summaries, state.summary_kv, state.summary_valid, state.memory
         )
@@ -256,7 +276,8 @@ class ContextualMemoryCompressor(nn.Module):
             frame_kv, cached, cached_kv = frame_kv.detach(), cached.detach(), cached_kv.detach()
         summaries, summary_valid = fifo_append(state.summaries, state.summary_valid, cached, mask, slot_dim=2)
         summary_kv, _ = fifo_append(state.summary_kv, state.summary_valid, cached_kv, mask, slot_dim=2)
-        memory = torch.where(mask[:, None, None], memory, state.memory)
+        if mask is not None:
+            memory = torch.where(mask[:, None, None], memory, state.memory)
         return CompressorState(obs_cache, obs_valid, summaries, summary_valid, memory, frame_kv, summary_kv)
 
     def forward(self, frames: Tensor, timesteps: Tensor, valid: Tensor, bptt_pushes: int = 0) -> Tensor:
@@ -277,15 +298,7 @@ class ContextualMemoryCompressor(nn.Module):
         # gradient and without dropout. Only the last pass is a training pass.
         first = int(valid.any(dim=0).long().argmax()) if bool(valid.any()) else n_frames
         split = max(first, n_frames - 1 - bptt_pushes)  # pushes [first, split) without graph, [split, n-1) with
-        with torch.no_grad(), record_function("vpwem.compressor_prefix"):
-            state = self.empty_state(batch)
-            for k in range(first, split):  # leading slots that no row uses change nothing: skip
-                state = self.push(state, frames[:, k], timesteps[:, k], valid[:, k])
-        with record_function("vpwem.compressor_bptt_pushes"):
-            if split < n_frames - 1:  # the passes that learn read the prefix's entries through their projections
-                state = self.reproject(state)
-            for k in range(split, n_frames - 1):
-                state = self.push(state, frames[:, k], timesteps[:, k], valid[:, k], keep_graph=True)
+        state = self._replay(frames, timesteps, valid, first, split)
         with record_function("vpwem.compressor_last_pass"):
             if frames.requires_grad:  # the same cache, rebuilt with graph: the loss reaches every cached frame
                 obs_cache, obs_valid = self.observation_cache(frames[:, first:], timesteps[:, first:], valid[:, first:])
@@ -297,6 +310,45 @@ class ContextualMemoryCompressor(nn.Module):
                 obs_cache, obs_valid, state.summaries, state.summary_valid, state.memory, dropout=self.training
             )
         return memory
+
+    def _replay(self, frames: Tensor, timesteps: Tensor, valid: Tensor, first: int, split: int) -> CompressorState:
+        """The state before the last pass of right-aligned rows (frames (B, K, D), timesteps and valid (B, K)):
+        the pushes of slots [first, split) without graph, as inference runs them, then those of [split, K - 1)
+        with graph (the BPTT pushes). Returns the state in the rows' own order.
+
+        Each pass is computed on the rows that push only. A row's pushes are its last slots, so with the rows
+        ordered by their first push the rows that push at a slot are a leading block that only grows, a row
+        joining it with the empty state: no pass is spent on a row before its first push (on whole episodes
+        about half of the passes a masked replay would run) and no row needs masking. The pushed frames are
+        stamped and projected in one batch beforehand, the prefix's without graph."""
+        batch, n_frames = valid.shape
+        starts = torch.where(valid.any(dim=1), valid.long().argmax(dim=1), n_frames)  # (B,) a row's first push
+        order = torch.argsort(starts, stable=True)
+        joined = torch.searchsorted(starts[order], torch.arange(n_frames - 1, device=starts.device), right=True).tolist()
+        frames, timesteps = frames[order], timesteps[order]
+        with torch.no_grad():
+            empty = self.empty_state(batch)
+            prefix = self.stamp(frames[:, :split], timesteps[:, :split])  # (B, split, D)
+            prefix_kv = self.frame_kv(prefix)  # (N, B, split, 2D)
+        learning = self.stamp(frames[:, split:-1], timesteps[:, split:-1])  # (B, K - 1 - split, D), with graph
+        stamped, stamped_kv = torch.cat([prefix, learning], dim=1), torch.cat([prefix_kv, self.frame_kv(learning)], dim=2)
+        state, active = empty.head(0), 0
+
+        def push(k: int, keep_graph: bool) -> None:
+            nonlocal state, active
+            if joined[k] > active:
+                state, active = state.concat(empty.head(joined[k] - active)), joined[k]
+            state = self._push_stamped(state, stamped[:active, k], stamped_kv[:, :active, k], None, keep_graph)
+
+        with torch.no_grad(), record_function("vpwem.compressor_prefix"):
+            for k in range(first, split):  # leading slots that no row uses change nothing: skip
+                push(k, keep_graph=False)
+        with record_function("vpwem.compressor_bptt_pushes"):
+            if split < n_frames - 1:  # the passes that learn read the prefix's entries through their projections
+                state = self.reproject(state)
+            for k in range(split, n_frames - 1):
+                push(k, keep_graph=True)
+        return state.concat(empty.head(batch - active)).rows(torch.argsort(order))
 
     def first_slot_with_gradient(self, n_frames: int, bptt_pushes: int) -> int:
         """Of ``n_frames`` right-aligned frames given to :meth:`forward`, the first slot whose frame can receive a
