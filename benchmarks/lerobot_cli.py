@@ -7,6 +7,8 @@ progress (training steps, eval batches) on one line, and fails with the log's ta
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
 import platform
@@ -22,6 +24,9 @@ from tqdm import tqdm
 
 BIN = Path(sys.executable).parent
 EVAL_SEED = 10_000  # evaluation env seeds start here; demos use seeds from 0, so they never overlap
+# A lock file that makes the evaluations of every benchmark sharing it take turns (two Long-Horizon Square
+# evaluations at once, 10 robosuite workers each, exhaust 24 GiB); unset, evaluations do not wait.
+EVAL_LOCK_VARIABLE = "LEROBOT_VPWEM_EVAL_LOCK"
 # The counter of a tqdm bar in the command's output ("Training:  40%|####  | 600/1500 [...").
 _PROGRESS = re.compile(rb"\| *(\d+)/(\d+) \[")
 
@@ -137,6 +142,18 @@ def _stopped_training(started: Path, command: list[str], out: Path) -> dict | No
     return {"seconds": record["seconds"] + segment, "resumes": record["resumes"] + 1}
 
 
+@contextlib.contextmanager
+def eval_turn():
+    """Hold the lock file named by ``$LEROBOT_VPWEM_EVAL_LOCK`` (waiting for it), or nothing when it is unset."""
+    path = os.environ.get(EVAL_LOCK_VARIABLE)
+    if not path:
+        yield
+        return
+    with open(path, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)  # released when the file is closed
+        yield
+
+
 def lerobot_eval(
     checkpoint: Path,
     out: Path,
@@ -146,22 +163,21 @@ def lerobot_eval(
     device: str = "cpu",
     label: str | None = None,
 ) -> dict:
-    """Evaluate a checkpoint on fresh env seeds. Returns success rate, per-episode successes and seconds."""
+    """Evaluate a checkpoint on fresh env seeds. Returns success rate, per-episode successes and seconds (not
+    counting a wait for :func:`eval_turn`)."""
     shutil.rmtree(out, ignore_errors=True)
-    seconds = run_logged(
-        [
-            str(BIN / "lerobot-eval"),
-            f"--policy.path={checkpoint}",
-            *env_flags,
-            f"--eval.n_episodes={n_episodes}",
-            f"--eval.batch_size={min(batch_size, n_episodes)}",
-            f"--policy.device={device}",
-            f"--seed={EVAL_SEED}",
-            f"--output_dir={out}",
-        ],
-        out.with_suffix(".log"),
-        label,
-    )
+    command = [
+        str(BIN / "lerobot-eval"),
+        f"--policy.path={checkpoint}",
+        *env_flags,
+        f"--eval.n_episodes={n_episodes}",
+        f"--eval.batch_size={min(batch_size, n_episodes)}",
+        f"--policy.device={device}",
+        f"--seed={EVAL_SEED}",
+        f"--output_dir={out}",
+    ]
+    with eval_turn():
+        seconds = run_logged(command, out.with_suffix(".log"), label)
     info = json.loads((out / "eval_info.json").read_text())
     successes = [bool(s) for task in info["per_task"] for s in task["metrics"]["successes"]]
     max_rewards = [float(r) for task in info["per_task"] for r in task["metrics"]["max_rewards"]]

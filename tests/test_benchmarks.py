@@ -773,3 +773,18 @@ def test_profile_step_reads_the_flags_of_a_recorded_run_and_names_the_recorded_o
     assert batch_size == 32
     with pytest.raises(SystemExit, match=r"pass --run as one of \['lhsq/DP-VPWEM'\]"):
         profile_step.recorded_run(results, "lhsq/DP (memory off)")
+
+
+def test_evaluations_sharing_a_lock_file_take_turns(tmp_path, monkeypatch):
+    import fcntl
+
+    lock = tmp_path / "eval.lock"
+    monkeypatch.delenv(lerobot_cli.EVAL_LOCK_VARIABLE, raising=False)
+    with lerobot_cli.eval_turn():  # unset: nothing is locked or created
+        assert not lock.exists()
+    monkeypatch.setenv(lerobot_cli.EVAL_LOCK_VARIABLE, str(lock))
+    with lerobot_cli.eval_turn(), lock.open() as other:  # another evaluation's attempt while this one holds it
+        with pytest.raises(BlockingIOError):
+            fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    with lock.open() as other:  # released after the evaluation
+        fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
