@@ -144,13 +144,19 @@ def _stopped_training(started: Path, command: list[str], out: Path) -> dict | No
 
 @contextlib.contextmanager
 def eval_turn():
-    """Hold the lock file named by ``$LEROBOT_VPWEM_EVAL_LOCK`` (waiting for it), or nothing when it is unset."""
+    """Hold the lock file named by ``$LEROBOT_VPWEM_EVAL_LOCK`` (waiting for it), or nothing when it is unset.
+    The lock is the runner's: a runner killed during an evaluation frees it while its ``lerobot-eval`` may
+    still be running."""
     path = os.environ.get(EVAL_LOCK_VARIABLE)
     if not path:
         yield
         return
-    with open(path, "a") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)  # released when the file is closed
+    with open(path, "a") as handle:  # the lock is released when the file is closed
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"[eval] another evaluation holds ${EVAL_LOCK_VARIABLE} ({path}): waiting for it", flush=True)
+            fcntl.flock(handle, fcntl.LOCK_EX)
         yield
 
 

@@ -67,15 +67,22 @@ def preset(name: str, out: Path) -> tuple[list[str], int]:
 
 
 def recorded_run(results: Path, run: str) -> tuple[list[str], int]:
-    """lerobot-train flags (dataset + policy) and batch size of the run ``TASK/VARIANT`` a benchmark's
-    ``results.json`` recorded (its first seed: the seeds share them)."""
-    task, _, variant = run.partition("/")
-    runs = [r for r in json.loads(results.read_text())["runs"] if r["task"] == task and r["variant"] == variant]
+    """lerobot-train flags (policy type, dataset, policy) and batch size of the run ``TASK/VARIANT`` (or
+    ``TASK/VARIANT@STEPS`` when it was trained for several step counts) a benchmark's ``results.json`` recorded;
+    its seeds share them."""
+    spec, _, steps = run.partition("@")
+    task, _, variant = spec.partition("/")
+    recorded = json.loads(results.read_text())["runs"]
+    runs = [r for r in recorded if r["task"] == task and r["variant"] == variant and (not steps or str(r["steps"]) == steps)]
     if not runs:
-        recorded = sorted({f"{r['task']}/{r['variant']}" for r in json.loads(results.read_text())["runs"]})
-        raise SystemExit(f"{results} records no run {run!r}; pass --run as one of {recorded}")
-    dataset = runs[0]["dataset"]
-    return [f"--dataset.repo_id=local/{Path(dataset).name}", f"--dataset.root={dataset}", *runs[0]["flags"]], runs[0]["batch_size"]
+        names = sorted({f"{r['task']}/{r['variant']}@{r['steps']}" for r in recorded})
+        raise SystemExit(f"{results} records no run {run!r}; pass --run as one of {names} (@STEPS may be left out)")
+    setups = {(r["policy_type"], r["dataset"], tuple(r["flags"]), r["batch_size"]) for r in runs}
+    if len(setups) > 1:
+        raise SystemExit(f"{run!r} matches runs of other setups (steps {sorted({r['steps'] for r in runs})}): add @STEPS")
+    policy_type, dataset, flags, batch_size = setups.pop()
+    return [f"--policy.type={policy_type}", f"--dataset.repo_id=local/{Path(dataset).name}", f"--dataset.root={dataset}",
+            *flags], batch_size
 
 
 def main() -> None:
@@ -91,7 +98,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", default="mikasa_stock")
     parser.add_argument("--results", type=Path, help="a benchmark's results.json: profile one of its runs, not a preset")
-    parser.add_argument("--run", help="TASK/VARIANT of the --results run to profile")
+    parser.add_argument("--run", help="TASK/VARIANT[@STEPS] of the --results run to profile")
     parser.add_argument("--steps", type=int, default=10, help="profiled steps (after 2 warm-up steps)")
     parser.add_argument("--in-memory", action="store_true")
     parser.add_argument("--out", type=Path, default=Path("outputs/profile_step"))
@@ -102,11 +109,15 @@ def main() -> None:
     register_third_party_plugins()
     if (args.results is None) != (args.run is None):
         raise SystemExit("--results and --run go together: the results.json and the TASK/VARIANT of one of its runs")
-    flags, batch_size = recorded_run(args.results, args.run) if args.results else preset(args.config, args.out)
+    if args.results:
+        flags, batch_size = recorded_run(args.results, args.run)
+    else:
+        flags, batch_size = preset(args.config, args.out)
+        flags = ["--policy.type=vpwem", *flags]
     flags = [*flags, *shlex.split(args.flags)]
     cfg = draccus.parse(
         TrainPipelineConfig,
-        args=["--policy.type=vpwem", "--policy.device=cpu", "--policy.push_to_hub=false", f"--batch_size={batch_size}",
+        args=["--policy.device=cpu", "--policy.push_to_hub=false", f"--batch_size={batch_size}",
               f"--output_dir={args.out / 'run'}", *flags],
     )
     cfg.validate()

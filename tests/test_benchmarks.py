@@ -761,22 +761,28 @@ def test_the_sweep_report_counts_the_demos_and_evaluation_episodes_of_each_targe
 def test_profile_step_reads_the_flags_of_a_recorded_run_and_names_the_recorded_ones(tmp_path):
     import profile_step
 
-    runs = [
-        {"task": "lhsq", "variant": "DP-VPWEM", "dataset": "/data/lhsq_50", "flags": ["--policy.dim_model=128"],
-         "batch_size": 32, "seed": seed}
-        for seed in (1, 2)
-    ]
+    def run(seed, steps, flags):
+        return {"task": "lhsq", "variant": "MaIL-VPWEM", "policy_type": "mail_vpwem", "dataset": "/data/lhsq_50",
+                "flags": flags, "batch_size": 32, "seed": seed, "steps": steps}
+
     results = tmp_path / "results.json"
-    results.write_text(json.dumps({"runs": runs}))
-    flags, batch_size = profile_step.recorded_run(results, "lhsq/DP-VPWEM")
-    assert flags == ["--dataset.repo_id=local/lhsq_50", "--dataset.root=/data/lhsq_50", "--policy.dim_model=128"]
+    results.write_text(json.dumps({"runs": [run(1, 100, ["--policy.dim_model=128"]), run(2, 100, ["--policy.dim_model=128"])]}))
+    flags, batch_size = profile_step.recorded_run(results, "lhsq/MaIL-VPWEM")
+    assert flags == ["--policy.type=mail_vpwem", "--dataset.repo_id=local/lhsq_50", "--dataset.root=/data/lhsq_50",
+                     "--policy.dim_model=128"]
     assert batch_size == 32
-    with pytest.raises(SystemExit, match=r"pass --run as one of \['lhsq/DP-VPWEM'\]"):
+    with pytest.raises(SystemExit, match=r"pass --run as one of \['lhsq/MaIL-VPWEM@100'\]"):
         profile_step.recorded_run(results, "lhsq/DP (memory off)")
+    # a budget with other flags trained the same variant: the step count picks one
+    results.write_text(json.dumps({"runs": [run(1, 100, []), run(1, 200, ["--policy.num_train_timesteps=10"])]}))
+    with pytest.raises(SystemExit, match=r"steps \[100, 200\]\): add @STEPS"):
+        profile_step.recorded_run(results, "lhsq/MaIL-VPWEM")
+    assert profile_step.recorded_run(results, "lhsq/MaIL-VPWEM@200")[0][-1] == "--policy.num_train_timesteps=10"
 
 
-def test_evaluations_sharing_a_lock_file_take_turns(tmp_path, monkeypatch):
+def test_evaluations_sharing_a_lock_file_take_turns(tmp_path, monkeypatch, capsys):
     import fcntl
+    import threading
 
     lock = tmp_path / "eval.lock"
     monkeypatch.delenv(lerobot_cli.EVAL_LOCK_VARIABLE, raising=False)
@@ -786,5 +792,10 @@ def test_evaluations_sharing_a_lock_file_take_turns(tmp_path, monkeypatch):
     with lerobot_cli.eval_turn(), lock.open() as other:  # another evaluation's attempt while this one holds it
         with pytest.raises(BlockingIOError):
             fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    with lock.open() as other:  # an evaluation that finds the lock held says so and waits
+        fcntl.flock(other, fcntl.LOCK_EX)
+        threading.Timer(0.5, lambda: fcntl.flock(other, fcntl.LOCK_UN)).start()
+        with lerobot_cli.eval_turn():
+            assert "waiting for it" in capsys.readouterr().out
     with lock.open() as other:  # released after the evaluation
         fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)

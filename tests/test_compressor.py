@@ -124,8 +124,8 @@ def test_rows_starting_at_different_slots_get_what_each_row_gets_alone(bptt):
     memory = compressor(frames, timesteps, valid, bptt_pushes=bptt)
     weights = torch.randn_like(memory)
     (memory * weights).sum().backward()
-    batch_grad = compressor.queries.grad.clone()
-    alone_grad = torch.zeros_like(batch_grad)
+    batch_grads = {name: param.grad.clone() for name, param in compressor.named_parameters()}
+    alone_grads = {name: torch.zeros_like(grad) for name, grad in batch_grads.items()}
     for row, start in enumerate(starts):
         compressor.zero_grad()
         row_frames = frames[row : row + 1, start:].detach().requires_grad_(True)
@@ -135,8 +135,10 @@ def test_rows_starting_at_different_slots_get_what_each_row_gets_alone(bptt):
         if start < n_frames:
             torch.testing.assert_close(frames.grad[row, start:], row_frames.grad[0])
         assert frames.grad[row, :start].abs().sum() == 0
-        alone_grad += compressor.queries.grad
-    torch.testing.assert_close(batch_grad, alone_grad)
+        for name, param in compressor.named_parameters():
+            if param.grad is not None:  # a row without pushes reaches only the empty-state weights
+                alone_grads[name] += param.grad
+    torch.testing.assert_close(batch_grads, alone_grads)
 
 
 def test_no_push_rows_get_the_empty_memory():

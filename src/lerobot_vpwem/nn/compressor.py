@@ -328,9 +328,10 @@ class ContextualMemoryCompressor(nn.Module):
         frames, timesteps = frames[order], timesteps[order]
         with torch.no_grad():
             empty = self.empty_state(batch)
-            prefix = self.stamp(frames[:, :split], timesteps[:, :split])  # (B, split, D)
-            prefix_kv = self.frame_kv(prefix)  # (N, B, split, 2D)
+            prefix = self.stamp(frames[:, first:split], timesteps[:, first:split])  # (B, split - first, D)
+            prefix_kv = self.frame_kv(prefix)  # (N, B, split - first, 2D)
         learning = self.stamp(frames[:, split:-1], timesteps[:, split:-1])  # (B, K - 1 - split, D), with graph
+        # slot k of the rows' pushes is index k - first of these
         stamped, stamped_kv = torch.cat([prefix, learning], dim=1), torch.cat([prefix_kv, self.frame_kv(learning)], dim=2)
         state, active = empty.head(0), 0
 
@@ -338,7 +339,8 @@ class ContextualMemoryCompressor(nn.Module):
             nonlocal state, active
             if joined[k] > active:
                 state, active = state.concat(empty.head(joined[k] - active)), joined[k]
-            state = self._push_stamped(state, stamped[:active, k], stamped_kv[:, :active, k], None, keep_graph)
+            index = k - first
+            state = self._push_stamped(state, stamped[:active, index], stamped_kv[:, :active, index], None, keep_graph)
 
         with torch.no_grad(), record_function("vpwem.compressor_prefix"):
             for k in range(first, split):  # leading slots that no row uses change nothing: skip
