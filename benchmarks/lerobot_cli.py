@@ -143,6 +143,20 @@ def _stopped_training(started: Path, command: list[str], out: Path) -> dict | No
 
 
 @contextlib.contextmanager
+def exclusive_lock(path: Path | str, waiting: str | None = None):
+    """Hold an exclusive ``flock`` on the file ``path`` (created if missing), waiting for it; ``waiting`` is
+    printed when another process holds it. Released when the block exits (the file closes)."""
+    with open(path, "a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            if waiting:
+                print(waiting, flush=True)
+            fcntl.flock(handle, fcntl.LOCK_EX)
+        yield
+
+
+@contextlib.contextmanager
 def eval_turn():
     """Hold the lock file named by ``$LEROBOT_VPWEM_EVAL_LOCK`` (waiting for it), or nothing when it is unset.
     The lock is the runner's: a runner killed during an evaluation frees it while its ``lerobot-eval`` may
@@ -151,12 +165,7 @@ def eval_turn():
     if not path:
         yield
         return
-    with open(path, "a") as handle:  # the lock is released when the file is closed
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            print(f"[eval] another evaluation holds ${EVAL_LOCK_VARIABLE} ({path}): waiting for it", flush=True)
-            fcntl.flock(handle, fcntl.LOCK_EX)
+    with exclusive_lock(path, f"[eval] another evaluation holds ${EVAL_LOCK_VARIABLE} ({path}): waiting for it"):
         yield
 
 

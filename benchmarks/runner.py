@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import fcntl
 import json
 import os
 import re
@@ -33,7 +32,7 @@ from lerobot.envs.utils import env_to_policy_features
 from tqdm import tqdm
 
 from lerobot_vpwem.envs.collect import collect_dataset
-from lerobot_cli import EVAL_SEED, lerobot_eval, lerobot_train, machine, mean_std
+from lerobot_cli import EVAL_SEED, exclusive_lock, lerobot_eval, lerobot_train, machine, mean_std
 
 
 @dataclass(frozen=True)
@@ -279,8 +278,7 @@ class ResultsFile:
     def update(self) -> Iterator[dict]:
         """The file's current content, to change in place; written back on exit, the lock held throughout."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        with open(self.lock_path, "a") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        with exclusive_lock(self.lock_path):
             results = self.read()
             yield results
             # Written whole, then renamed: a reader never sees a half-written file, nor does an interrupt leave one.
