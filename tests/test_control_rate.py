@@ -60,6 +60,17 @@ def test_an_unpaced_loop_is_not_judged_by_its_wall_clock_rate(caplog):
     assert not warnings(caplog)
 
 
+def test_a_slow_call_that_starts_no_interval_does_not_make_an_unpaced_loop_look_paced(caplog):
+    # a decision every frame (n_action_steps=1) on a loaded machine: steady 0.28 s calls, and a slow one on the
+    # last frame of each 17-frame window, which no interval of that window contains
+    def busy(i: int) -> float:
+        return 1.0 if i % 17 == 16 else 0.28
+
+    clock = ScriptedClock(lambda i: 0.002 + busy(i - 1) if i else 0.0, busy)
+    run(ControlRateCheck(fps=30, clock=clock), 100)
+    assert not warnings(caplog)
+
+
 def test_nothing_is_judged_without_a_training_fps_or_across_a_reset(caplog):
     run(ControlRateCheck(fps=None, clock=ScriptedClock(lambda i: 0.1, decision_every_4)), 100)
     check = ControlRateCheck(fps=30, clock=ScriptedClock(lambda i: 0.1, decision_every_4))

@@ -9,7 +9,8 @@ the next period, so their frame intervals stay nearly constant although the poli
 decision tick denoises a whole chunk, the other ticks pop a queue): the sleep absorbs it. ``lerobot-eval`` and
 simulators run as fast as they can, and that variation passes straight into their intervals. The check
 therefore judges the rate only over windows whose intervals vary less than half as much as the policy's time;
-windows where the policy's time does not vary (a decision every tick) are not judged.
+windows where the policy's time varies by less than half its median (a decision every tick: jitter only) are
+not judged.
 """
 
 from __future__ import annotations
@@ -60,9 +61,14 @@ class ControlRateCheck:
             return
         starts = list(self._starts)
         intervals = [b - a for a, b in zip(starts, starts[1:])]  # (window,)
-        busy_spread = max(self._busy) - min(self._busy)
+        # interval j spans frame j's policy call: compare with the same frames' busy times (the window's last
+        # frame starts no interval, and a slow last call alone would make a steady unpaced loop look paced)
+        covered = list(self._busy)[:-1]  # (window,)
+        busy_spread = max(covered) - min(covered)
         self.reset()  # judge disjoint windows
-        paced = busy_spread > 0 and max(intervals) - min(intervals) < 0.5 * busy_spread
+        # a decision every frame varies by jitter only (and by float noise when steady): not judged
+        varies = busy_spread > 0.5 * statistics.median(covered)
+        paced = varies and max(intervals) - min(intervals) < 0.5 * busy_spread
         if not paced:
             return
         rate = 1.0 / statistics.median(intervals)
