@@ -7,6 +7,8 @@ Tasks (non-privileged state observation unless noted; see ``lerobot_vpwem/envs/m
   bound of the same policy, data and budget.
 * ``gap30`` / ``gap100`` / ``gap300`` (and ``gap5``): cue 5 steps, then a fixed cue-to-choice delay, then 20
   steps to reach the cube: the delay sweep. ``gap30_cue_visible``: ``gap30``'s Markovian upper bound.
+* ``rc5`` / ``rc9``: ``RememberColor5-VLA-v0`` / ``RememberColor9-VLA-v0``, ``stock`` with five / nine cubes
+  (chance 1/5, 1/9); ``rc5_cue_visible`` / ``rc9_cue_visible``: their Markovian upper bounds.
 * ``long``: ``RememberColor3-Long-VLA-v0`` (cue 10-100, gap 50-450, 600 steps).
 * ``rgb``: ``stock`` from the 64x64 base camera + proprio.
 
@@ -17,7 +19,7 @@ docs/memory_sweep.md, e.g. ``DP-VPWEM memory batch-norm + recall + memory fusion
 ``--variants`` picks rows). Every run is
 ``lerobot-vpwem-train`` (the same losses as ``lerobot-train``, ~3x faster here; ``--trainer`` picks another)
 then ``lerobot-eval`` on env seeds disjoint from the demos'. Success is the strict rule (``info["is_success"]``): the arm ends at rest on the cued cube and
-never rested on another; chance is 1/3.
+never rested on another; chance is one over the number of cubes.
 
     python benchmarks/mikasa_memory.py                       # quick budget, all tasks
     python benchmarks/mikasa_memory.py --tasks stock          # one task
@@ -101,6 +103,17 @@ TASKS = {
     "stock_cue_visible": Task("stock_cue_visible", "mikasa", {"cue_visible": True}, history_flags(25)),
     **{name: _gap_task(gap) for name, gap in GAPS.items()},
     "gap30_cue_visible": _gap_task(30, cue_visible=True),  # gap30's Markovian upper bound
+    **{
+        f"rc{n}{'_cue_visible' if visible else ''}": Task(
+            f"rc{n}{'_cue_visible' if visible else ''}",
+            "mikasa",
+            {"task": f"RememberColor{n}-VLA-v0", **({"cue_visible": True} if visible else {})},
+            history_flags(25),
+            chance=1 / n,
+        )
+        for n in (5, 9)
+        for visible in (False, True)
+    },
     "long": Task("long", "mikasa", {"task": "RememberColor3-Long-VLA-v0"}, history_flags(600, ratio=10, sampling="strided")),
     "rgb": Task(
         "rgb",
@@ -199,7 +212,7 @@ def delay_plot(summary: list[dict], path: Path) -> None:
 
 
 BENCHMARK = runner.Benchmark(
-    title="MIKASA-Robo RememberColor3: DP-VPWEM vs memory-off DP",
+    title="MIKASA-Robo RememberColor: DP-VPWEM vs memory-off DP",
     description=__doc__,
     default_out="outputs/bench_mikasa",
     budgets=BUDGETS,

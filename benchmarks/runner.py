@@ -43,6 +43,7 @@ class Task:
     env_type: str
     env: dict = field(default_factory=dict)
     policy_flags: tuple[str, ...] = ()  # task-specific VPWEM-family flags (history length, ...)
+    chance: float | None = None  # this task's chance success, over the benchmark's (e.g. 1/9 with nine choices)
 
     def env_flags(self) -> list[str]:
         return [f"--env.type={self.env_type}", *(f"--env.{k}={v}" for k, v in self.env.items())]
@@ -411,7 +412,8 @@ def table(summary: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def bar_plot(summary: list[dict], path: Path, title: str, chance: float | None = None) -> None:
+def bar_plot(summary: list[dict], path: Path, title: str, chance: dict[str, float | None] | None = None) -> None:
+    """One panel per task; ``chance`` maps a task to the dashed chance line drawn on its panel."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -425,8 +427,9 @@ def bar_plot(summary: list[dict], path: Path, title: str, chance: float | None =
             range(len(rows)), [r["success_mean"] for r in rows], yerr=[r["success_std"] for r in rows], capsize=3
         )
         ax.set_xticks(range(len(rows)), [r["variant"] for r in rows], rotation=30, ha="right", fontsize=8)
-        if chance is not None:
-            ax.axhline(chance, ls="--", c="k", lw=0.8, label=f"chance ({chance:.2f})")
+        task_chance = (chance or {}).get(task)
+        if task_chance is not None:
+            ax.axhline(task_chance, ls="--", c="k", lw=0.8, label=f"chance ({task_chance:.2f})")
             ax.legend(loc="upper right", fontsize=7)
         ax.set_ylim(0, 1)
         ax.set_title(task, fontsize=9)
@@ -469,10 +472,14 @@ class Benchmark:
     tasks: dict[str, Task]
     variants: dict[str, list[Variant]]
     base_flags: tuple[str, ...]
-    chance: float | None = None
+    chance: float | None = None  # of every task whose own ``Task.chance`` is None
     after_eval: Callable[[Path, Task], dict] | None = None  # see run()
     trainer: str = "lerobot-train"  # default of --trainer
     default_tasks: tuple[str, ...] | None = None  # default of --tasks (None: every task)
+
+    def chances(self) -> dict[str, float | None]:
+        """Each task's chance success: the task's own, else the benchmark's."""
+        return {name: self.chance if task.chance is None else task.chance for name, task in self.tasks.items()}
 
 
 def main(benchmark: Benchmark) -> tuple[argparse.Namespace, list[dict]]:
@@ -486,7 +493,7 @@ def main(benchmark: Benchmark) -> tuple[argparse.Namespace, list[dict]]:
     )
     summary = summarise(results, args.tasks.split(","), args.budget_spec.steps, args.budget_spec.seeds)
     print(report(results, summary, args.out, benchmark.title))
-    bar_plot(summary, args.out / "success.png", benchmark.title, chance=benchmark.chance)
+    bar_plot(summary, args.out / "success.png", benchmark.title, chance=benchmark.chances())
     print(f"results: {args.out}/results.md, summary.json, success.png")
     return args, summary
 

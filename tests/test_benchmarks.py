@@ -42,7 +42,9 @@ from presets import (  # noqa: E402
     RECIPE_MEMORY_PATH,
 )
 from lerobot_vpwem.envs.collect import collect_dataset  # noqa: E402
+from lerobot_vpwem.envs.configs import MikasaEnv  # noqa: E402
 from lerobot_vpwem.envs.cue_recall import CueRecall  # noqa: E402
+from lerobot_vpwem.envs.mikasa import parse_task  # noqa: E402
 from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy  # noqa: E402
 
 
@@ -353,6 +355,14 @@ def test_gap30_s_upper_bound_shows_the_cue_and_stays_off_the_delay_plot(tmp_path
     run = {"variant": "DP (memory off)", "success_mean": 0.5, "success_std": 0.0}
     mikasa_memory.delay_plot([{**run, "task": "gap30"}, {**run, "task": "gap30_cue_visible"}], tmp_path / "delay.png")
     assert (tmp_path / "delay.png").is_file()  # a delay read from "gap30_cue_visible" would raise
+
+
+def test_every_mikasa_task_plots_one_over_its_number_of_cubes_as_chance():
+    chances = mikasa_memory.BENCHMARK.chances()
+    for name, task in mikasa_memory.TASKS.items():
+        n_colours, _ = parse_task(task.env.get("task", MikasaEnv().task))
+        assert chances[name] == pytest.approx(1 / n_colours), name
+    assert chances["rc9"] == pytest.approx(1 / 9) and chances["stock"] == pytest.approx(1 / 3)
 
 
 def test_an_unknown_variant_name_is_refused_before_any_work(tmp_path):
