@@ -95,6 +95,17 @@ def _gap_task(gap: int, cue_visible: bool = False) -> Task:
     )
 
 
+def _colours_task(n_colours: int, cue_visible: bool = False) -> Task:
+    """``stock`` with ``n_colours`` cubes (``RememberColor{n}-VLA-v0``), or its Markovian upper bound."""
+    return Task(
+        f"rc{n_colours}" + ("_cue_visible" if cue_visible else ""),
+        "mikasa",
+        {"task": f"RememberColor{n_colours}-VLA-v0", **({"cue_visible": True} if cue_visible else {})},
+        history_flags(25),
+        chance=1 / n_colours,
+    )
+
+
 GAPS = {f"gap{gap}": gap for gap in (5, 30, 100, 300)}  # the delay sweep: task name -> cue-to-choice delay
 TASKS = {
     "stock": Task("stock", "mikasa", {}, history_flags(25)),
@@ -103,17 +114,7 @@ TASKS = {
     "stock_cue_visible": Task("stock_cue_visible", "mikasa", {"cue_visible": True}, history_flags(25)),
     **{name: _gap_task(gap) for name, gap in GAPS.items()},
     "gap30_cue_visible": _gap_task(30, cue_visible=True),  # gap30's Markovian upper bound
-    **{
-        f"rc{n}{'_cue_visible' if visible else ''}": Task(
-            f"rc{n}{'_cue_visible' if visible else ''}",
-            "mikasa",
-            {"task": f"RememberColor{n}-VLA-v0", **({"cue_visible": True} if visible else {})},
-            history_flags(25),
-            chance=1 / n,
-        )
-        for n in (5, 9)
-        for visible in (False, True)
-    },
+    **{task.name: task for task in (_colours_task(n, visible) for n in (5, 9) for visible in (False, True))},
     "long": Task("long", "mikasa", {"task": "RememberColor3-Long-VLA-v0"}, history_flags(600, ratio=10, sampling="strided")),
     "rgb": Task(
         "rgb",
