@@ -19,6 +19,7 @@ import os
 import re
 import shutil
 import sys
+import textwrap
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -420,13 +421,16 @@ def bar_plot(summary: list[dict], path: Path, title: str, chance: dict[str, floa
     import matplotlib.pyplot as plt
 
     tasks = list(dict.fromkeys(row["task"] for row in summary))
-    fig, axes = plt.subplots(1, len(tasks), figsize=(max(5.5, 2.0 + 0.6 * len(summary)), 3.8), squeeze=False)
+    fig, axes = plt.subplots(
+        1, len(tasks), figsize=(max(5.5, 2.0 + 0.6 * len(summary)), 4.6), squeeze=False, layout="constrained"
+    )
     for ax, task in zip(axes[0], tasks, strict=True):
         rows = [row for row in summary if row["task"] == task]
         ax.bar(
             range(len(rows)), [r["success_mean"] for r in rows], yerr=[r["success_std"] for r in rows], capsize=3
         )
-        ax.set_xticks(range(len(rows)), [r["variant"] for r in rows], rotation=30, ha="right", fontsize=8)
+        labels = [textwrap.fill(r["variant"], 32) for r in rows]  # the memory-fix rows' names run to 100 characters
+        ax.set_xticks(range(len(rows)), labels, rotation=30, ha="right", fontsize=7)
         task_chance = (chance or {}).get(task)
         if task_chance is not None:
             ax.axhline(task_chance, ls="--", c="k", lw=0.8, label=f"chance ({task_chance:.2f})")
@@ -435,7 +439,6 @@ def bar_plot(summary: list[dict], path: Path, title: str, chance: dict[str, floa
         ax.set_title(task, fontsize=9)
     axes[0][0].set_ylabel("success rate")
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
 

@@ -7,6 +7,7 @@ import shutil
 import subprocess
 import sys
 import time
+import warnings
 from dataclasses import replace
 from pathlib import Path
 
@@ -363,6 +364,19 @@ def test_every_mikasa_task_plots_one_over_its_number_of_cubes_as_chance():
         n_colours, _ = parse_task(task.env.get("task", MikasaEnv().task))
         assert chances[name] == pytest.approx(1 / n_colours), name
     assert chances["rc9"] == pytest.approx(1 / 9) and chances["stock"] == pytest.approx(1 / 3)
+
+
+def test_the_success_plot_lays_out_the_memory_fix_rows_long_names(tmp_path):
+    """The headline row's 130-character name once made matplotlib give up laying out the panels (a warning)."""
+    rows = [
+        {"task": task, "variant": variant.name, "success_mean": 0.5, "success_std": 0.1}
+        for task in ("rc5", "rc9", "rc9_cue_visible")
+        for variant in (mikasa_memory.VPWEM_ENCODER_GRAD_GATE_RECON, mikasa_memory.MEMORY_OFF)
+    ]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        runner.bar_plot(rows, tmp_path / "success.png", "t", chance=mikasa_memory.BENCHMARK.chances())
+    assert (tmp_path / "success.png").stat().st_size > 0
 
 
 def test_an_unknown_variant_name_is_refused_before_any_work(tmp_path):
