@@ -8,7 +8,7 @@ memory-less row can do better than chance (1/3).
 
 LeRobot's ``diffusion`` cannot train on this task: LeRobotDataset stores a feature of shape (1,) as a
 scalar, so the 1-D pointer action comes back as (B, T) without its last axis and its U-Net fails on the
-shape (our policies put the axis back, ``policies/vpwem/validation.py``); it needs an image or an
+shape (our policies put the axis back, ``policies/vpwem/batch.py``); it needs an image or an
 ``environment_state`` too. It is in the MIKASA table (``baselines.py``).
 
 MIKASA's rows (``baselines.py``) need GPU-sized training; these fit 2 CPU cores, so this is where the
