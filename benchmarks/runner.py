@@ -421,20 +421,23 @@ def bar_plot(summary: list[dict], path: Path, title: str, chance: dict[str, floa
     import matplotlib.pyplot as plt
 
     tasks = list(dict.fromkeys(row["task"] for row in summary))
+    bars = [sum(row["task"] == task for row in summary) for task in tasks]
     fig, axes = plt.subplots(
-        1, len(tasks), figsize=(max(5.5, 2.0 + 0.6 * len(summary)), 4.6), squeeze=False, layout="constrained"
+        1, len(tasks), figsize=(max(5.5, 0.6 + 1.3 * sum(bars)), 5.0), squeeze=False, layout="constrained",
+        gridspec_kw={"width_ratios": bars},  # every bar as wide, whatever the panel's number of rows
     )
     for ax, task in zip(axes[0], tasks, strict=True):
         rows = [row for row in summary if row["task"] == task]
         ax.bar(
             range(len(rows)), [r["success_mean"] for r in rows], yerr=[r["success_std"] for r in rows], capsize=3
         )
-        labels = [textwrap.fill(r["variant"], 32) for r in rows]  # the memory-fix rows' names run to 100 characters
-        ax.set_xticks(range(len(rows)), labels, rotation=30, ha="right", fontsize=7)
+        labels = [textwrap.fill(r["variant"], 18) for r in rows]  # the memory-fix rows' names run to 130 characters
+        ax.set_xticks(range(len(rows)), labels, fontsize=6)
+        ax.set_xlim(-0.6, len(rows) - 0.4)
         task_chance = (chance or {}).get(task)
         if task_chance is not None:
-            ax.axhline(task_chance, ls="--", c="k", lw=0.8, label=f"chance ({task_chance:.2f})")
-            ax.legend(loc="upper right", fontsize=7)
+            ax.axhline(task_chance, ls="--", c="k", lw=0.8)
+            ax.text(len(rows) - 0.45, task_chance + 0.01, f"chance {task_chance:.2f}", ha="right", va="bottom", fontsize=6)
         ax.set_ylim(0, 1)
         ax.set_title(task, fontsize=9)
     axes[0][0].set_ylabel("success rate")
