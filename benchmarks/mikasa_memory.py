@@ -85,33 +85,34 @@ def history_flags(frames: int, ratio: int = 5, sampling: str = "dense") -> tuple
     )
 
 
+def _mikasa_task(name: str, env: dict, flags: tuple[str, ...], cue_visible: bool = False, **fields) -> Task:
+    """A MIKASA task or, with ``cue_visible``, its Markovian upper bound ``<name>_cue_visible``: the same task with
+    the cued colour in every observation. Until the memory-off DP solves that, a low score on the task says the
+    control setup or budget fails, not memory."""
+    if cue_visible:
+        name, env = f"{name}_cue_visible", {**env, "cue_visible": True}
+    return Task(name, "mikasa", env, flags, **fields)
+
+
 def _gap_task(gap: int, cue_visible: bool = False) -> Task:
     # cue 5 = subsample ratio: every strided phase holds exactly one cue frame, so strided loading works.
-    return Task(
-        f"gap{gap}" + ("_cue_visible" if cue_visible else ""),
-        "mikasa",
-        {"cue_steps": 5, "empty_steps": gap, **({"cue_visible": True} if cue_visible else {})},
-        history_flags(5 + gap + 20, sampling="strided"),
+    return _mikasa_task(
+        f"gap{gap}", {"cue_steps": 5, "empty_steps": gap}, history_flags(5 + gap + 20, sampling="strided"), cue_visible
     )
 
 
 def _colours_task(n_colours: int, cue_visible: bool = False) -> Task:
-    """``stock`` with ``n_colours`` cubes (``RememberColor{n}-VLA-v0``), or its Markovian upper bound."""
-    return Task(
-        f"rc{n_colours}" + ("_cue_visible" if cue_visible else ""),
-        "mikasa",
-        {"task": f"RememberColor{n_colours}-VLA-v0", **({"cue_visible": True} if cue_visible else {})},
-        history_flags(25),
+    """``stock`` with ``n_colours`` cubes (``RememberColor{n}-VLA-v0``), or its upper bound."""
+    return _mikasa_task(
+        f"rc{n_colours}", {"task": f"RememberColor{n_colours}-VLA-v0"}, history_flags(25), cue_visible,
         chance=1 / n_colours,
     )
 
 
 GAPS = {f"gap{gap}": gap for gap in (5, 30, 100, 300)}  # the delay sweep: task name -> cue-to-choice delay
 TASKS = {
-    "stock": Task("stock", "mikasa", {}, history_flags(25)),
-    # The Markovian upper bound: the same task with the cued colour in every observation. Until the
-    # memory-off DP solves this, a low score on `stock` says the control setup or budget fails, not memory.
-    "stock_cue_visible": Task("stock_cue_visible", "mikasa", {"cue_visible": True}, history_flags(25)),
+    "stock": _mikasa_task("stock", {}, history_flags(25)),
+    "stock_cue_visible": _mikasa_task("stock", {}, history_flags(25), cue_visible=True),
     **{name: _gap_task(gap) for name, gap in GAPS.items()},
     "gap30_cue_visible": _gap_task(30, cue_visible=True),  # gap30's Markovian upper bound
     **{task.name: task for task in (_colours_task(n, visible) for n in (5, 9) for visible in (False, True))},

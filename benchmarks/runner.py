@@ -420,14 +420,15 @@ def bar_plot(summary: list[dict], path: Path, title: str, chance: dict[str, floa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    tasks = list(dict.fromkeys(row["task"] for row in summary))
-    bars = [sum(row["task"] == task for row in summary) for task in tasks]
+    panels: dict[str, list[dict]] = {}  # task -> its rows, in the summary's order
+    for row in summary:
+        panels.setdefault(row["task"], []).append(row)
+    bars = [len(rows) for rows in panels.values()]
     fig, axes = plt.subplots(
-        1, len(tasks), figsize=(max(5.5, 0.6 + 1.3 * sum(bars)), 5.0), squeeze=False, layout="constrained",
+        1, len(panels), figsize=(max(5.5, 0.6 + 1.3 * sum(bars)), 5.0), squeeze=False, layout="constrained",
         gridspec_kw={"width_ratios": bars},  # every bar as wide, whatever the panel's number of rows
     )
-    for ax, task in zip(axes[0], tasks, strict=True):
-        rows = [row for row in summary if row["task"] == task]
+    for ax, (task, rows) in zip(axes[0], panels.items(), strict=True):
         ax.bar(
             range(len(rows)), [r["success_mean"] for r in rows], yerr=[r["success_std"] for r in rows], capsize=3
         )
