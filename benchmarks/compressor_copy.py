@@ -30,7 +30,7 @@ import torch
 from memory_probe import separation
 from torch import Tensor, nn
 
-from lerobot_cli import machine
+from lerobot_cli import command_line, machine
 from lerobot_vpwem.nn.compressor import ContextualMemoryCompressor
 
 DIM, LAYERS, TOKENS, HEADS, DROPOUT, N_CUES, BATCH, HELD_OUT = 64, 2, 2, 4, 0.1, 3, 32, 300
@@ -141,7 +141,7 @@ def main() -> None:
             print(rows[-1], flush=True)
     text = "\n".join(
         [
-            f"`python {' '.join(sys.argv)}`: {args.steps} steps x batch {BATCH} per run; {machine()}. Memory after "
+            f"`{command_line(sys.argv)}`: {args.steps} steps x batch {BATCH} per run; {machine()}. Memory after "
             f"the last push of {HELD_OUT} held-out episodes: nearest-centroid cue accuracy (chance {1 / N_CUES:.2f}) "
             "/ cue shift.",
             "",

@@ -37,7 +37,7 @@ import torch
 
 from train_speed import step_times
 
-from lerobot_cli import BIN, machine
+from lerobot_cli import BIN, command_line, machine
 from presets import PAPER_MEMORY_FLAGS, RECIPE_ENCODER, RECIPE_MEMORY_PATH
 
 RATIO = 20
@@ -253,7 +253,7 @@ def build_store(stage1: str, root: Path, store_dir: Path, batch_size: int) -> fl
 def report(results: dict, args, hardware: str) -> None:
     base = results.get("DP L=2")
     lines = [
-        f"`python {' '.join(sys.argv)}`: synthetic ALOHA layout, 3 video cameras at {args.image}, 14-D, 50 fps, "
+        f"`{command_line(sys.argv)}`: synthetic ALOHA layout, 3 video cameras at {args.image}, 14-D, 50 fps, "
         f"{args.episodes} episodes per length, batch {args.batch_size}, D = 128, denoiser depth 4, r = {RATIO}, one "
         f"process (no loader workers); {hardware}. Ratios are against DP L=2 in the same run.",
         "",

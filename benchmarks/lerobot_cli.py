@@ -13,6 +13,7 @@ import json
 import os
 import platform
 import re
+import shlex
 import shutil
 import statistics
 import subprocess
@@ -207,6 +208,11 @@ def lerobot_eval(
 def mean_std(values: list[float]) -> tuple[float, float]:
     """Mean and sample standard deviation (0 for a single value)."""
     return statistics.fmean(values), statistics.stdev(values) if len(values) > 1 else 0.0
+
+
+def command_line(argv: list[str]) -> str:
+    """The command a report quotes, shell-quoted so it pastes back as it ran (variant names hold spaces)."""
+    return "python " + shlex.join(argv)
 
 
 def machine() -> str:

@@ -36,6 +36,7 @@ import torch
 from lerobot.envs.utils import preprocess_observation
 from baselines_cue_recall import TASK
 from checkpoints import load_policy
+from lerobot_cli import command_line
 from torch import Tensor
 
 from lerobot_vpwem.envs.cue_recall import CueRecall, cue_recall_expert
@@ -178,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     result["setup"] = {"policy_path": str(args.policy_path), "env": env_kwargs, **{
         k: getattr(args, k) for k in ("episodes_per_target", "hold_still", "seed")}}
-    write_probe(args.out, f"python benchmarks/memory_probe.py {' '.join(argv or sys.argv[1:])}", result, table(result))
+    write_probe(args.out, command_line(["benchmarks/memory_probe.py", *(argv or sys.argv[1:])]), result, table(result))
     return 0
 
 

@@ -38,6 +38,7 @@ from pathlib import Path
 
 import torch
 from checkpoints import load_policy
+from lerobot_cli import command_line
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import OBS_ENV_STATE
 from memory_probe import separation, write_probe
@@ -147,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     if losses:
         report += f"\n\nDiffusion loss per frame, last {args.frame_loss_episodes} demos, {args.noise_draws} draws:\n\n"
         report += frame_loss_table(losses)
-    command = f"python benchmarks/mikasa_memory_probe.py {' '.join(argv or sys.argv[1:])}"
+    command = command_line(["benchmarks/mikasa_memory_probe.py", *(argv or sys.argv[1:])])
     result = {"command": command, "rows": rows, "replay_max_relative_difference": gap, "frame_loss": losses}
     write_probe(args.out, command, result, report)
     return 0

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from checkpoints import load_policy
 from lerobot.envs.utils import preprocess_observation
-from lerobot_cli import EVAL_SEED
+from lerobot_cli import EVAL_SEED, command_line
 from mikasa_memory import TASKS
 
 from lerobot_vpwem.envs.mikasa import GOAL_THRESH, MikasaRememberColor
@@ -196,8 +196,8 @@ def main(argv: list[str] | None = None) -> int:
     print(report)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "outcomes.json").write_text(json.dumps({"setup": setup, **summary, "per_episode": episodes}, indent=2))
-    command = " ".join(argv if argv is not None else sys.argv[1:])
-    (args.out / "outcomes.md").write_text(f"`python benchmarks/mikasa_outcomes.py {command}`\n\n{report}")
+    command = command_line(["benchmarks/mikasa_outcomes.py", *(argv if argv is not None else sys.argv[1:])])
+    (args.out / "outcomes.md").write_text(f"`{command}`\n\n{report}")
     print(f"outcomes: {args.out / 'outcomes.json'}, {args.out / 'outcomes.md'}")
     return 0
 

@@ -37,7 +37,7 @@ import train_speed
 from runner import ResultsFile, _dataset
 
 from lerobot_vpwem.data.in_memory import InMemoryLeRobotDataset
-from lerobot_cli import machine
+from lerobot_cli import command_line, machine
 
 REGIONS = (
     "vpwem.encode_window",
@@ -158,7 +158,7 @@ def main() -> None:
     total = mean["data_s"] + mean["update_s"]
     order = ["data_s", *REGIONS, "backward + optimiser + EMA + rest"]
     lines = [
-        f"`python benchmarks/profile_step.py {shlex.join(sys.argv[1:])}`: batch {batch_size}, mean over {len(rows)} "
+        f"`{command_line(['benchmarks/profile_step.py', *sys.argv[1:]])}`: batch {batch_size}, mean over {len(rows)} "
         f"profiled steps (profiler overhead included); {machine()}.",
         "",
         "| part of the step | s/step | share |",

@@ -33,7 +33,7 @@ from lerobot.envs.utils import env_to_policy_features
 from tqdm import tqdm
 
 from lerobot_vpwem.envs.collect import collect_dataset
-from lerobot_cli import EVAL_SEED, exclusive_lock, lerobot_eval, lerobot_train, machine, mean_std
+from lerobot_cli import EVAL_SEED, command_line, exclusive_lock, lerobot_eval, lerobot_train, machine, mean_std
 
 
 @dataclass(frozen=True)
@@ -245,7 +245,7 @@ def run(
     # The report's setup is this command's selection; a report-only command is spelled as the one that runs
     # (or finds finished) the reported runs, and changes nothing on disk.
     setup = {
-        "command": "python " + " ".join(arg for arg in sys.argv if arg != "--report-only"),
+        "command": command_line([arg for arg in sys.argv if arg != "--report-only"]),
         "budget": asdict(budget),
         "machine": machine(),
         "eval_env_seeds": f"{EVAL_SEED}..{EVAL_SEED + budget.eval_episodes - 1}",

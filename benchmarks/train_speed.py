@@ -31,7 +31,7 @@ import baselines_cue_recall
 import mikasa_memory
 from runner import Budget, Task, _dataset
 
-from lerobot_cli import lerobot_train, machine
+from lerobot_cli import command_line, lerobot_train, machine
 
 CONFIGS: dict[str, tuple[Task, Budget, tuple[str, ...]]] = {
     # Step time does not depend on the demo count: 100 demos (the quick budget collects 500) keep setup short.
@@ -97,7 +97,7 @@ def main() -> None:
         )
     text = "\n".join(
         [
-            f"`python {' '.join(sys.argv)}`: {args.steps} steps per run, seed 1; {machine()}. Step time = LeRobot's "
+            f"`{command_line(sys.argv)}`: {args.steps} steps per run, seed 1; {machine()}. Step time = LeRobot's "
             "logged data_s + updt_s, mean over the log windows after the first; both runs of a row back to back, "
             "both with --num_workers=1.",
             "",

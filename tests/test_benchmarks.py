@@ -3,6 +3,7 @@
 
 import json
 import os
+import shlex
 import shutil
 import subprocess
 import sys
@@ -417,6 +418,8 @@ def test_report_only_reports_the_recorded_runs_and_trains_nothing(tmp_path, monk
     printed = capsys.readouterr().out
     assert f"stock DP-VPWEM seed 1 at {budget.steps} steps is not recorded" in printed
     assert "training seeds [1, 2]" in printed and "--report-only" not in (tmp_path / "bench" / "results.md").read_text()
+    quoted = (tmp_path / "bench" / "results.md").read_text().split("`")[1]  # the command the report quotes
+    assert shlex.split(quoted) == ["python", *argv[:-1]]  # it pastes back as it ran: "DP (memory off)" is one word
     assert not (tmp_path / "bench" / "data").exists()
 
 
