@@ -373,15 +373,24 @@ def check_dataset_matches_env(root: Path, task: Task) -> None:
         )
 
 
-def summarise(results: dict, tasks: list[str], steps: int, seeds: tuple[int, ...]) -> list[dict]:
+def summarise(
+    results: dict, tasks: list[str], steps: int, seeds: tuple[int, ...], variants: dict[str, list[str]] | None = None
+) -> list[dict]:
     """One row per (task, variant): mean ± std over the runs measured at ``steps`` with one of ``seeds``
-    (so ``--seeds 1`` reports seed 1 even when results.json holds more)."""
+    (so ``--seeds 1`` reports seed 1 even when results.json holds more). Rows follow ``tasks`` and, within a
+    task, its ``variants`` (the benchmark's order; a variant not listed comes last, in the order recorded),
+    not the order in which side-by-side runners happened to finish."""
     rows = {}
     for r in results["runs"]:
         if r["task"] in tasks and r["steps"] == steps and r["seed"] in seeds:
             rows.setdefault((r["task"], r["variant"]), []).append(r)
+    def position(key: tuple[str, str]) -> tuple[int, int]:
+        task, variant = key
+        names = (variants or {}).get(task, [])
+        return tasks.index(task), names.index(variant) if variant in names else len(names)
+
     summary = []
-    for (task, variant), runs in rows.items():
+    for (task, variant), runs in sorted(rows.items(), key=lambda item: position(item[0])):
         mean, std = mean_std([r["success"] for r in runs])
         summary.append(
             {
@@ -498,7 +507,9 @@ def main(benchmark: Benchmark) -> tuple[argparse.Namespace, list[dict]]:
     results = run(
         args, benchmark.tasks, benchmark.variants, benchmark.base_flags, benchmark.title, benchmark.after_eval
     )
-    summary = summarise(results, args.tasks.split(","), args.budget_spec.steps, args.budget_spec.seeds)
+    tasks = args.tasks.split(",")
+    order = {task: [variant.name for variant in benchmark.variants[task]] for task in tasks}
+    summary = summarise(results, tasks, args.budget_spec.steps, args.budget_spec.seeds, order)
     print(report(results, summary, args.out, benchmark.title))
     bar_plot(summary, args.out / "success.png", benchmark.title, chance=benchmark.chances())
     print(f"results: {args.out}/results.md, summary.json, success.png")

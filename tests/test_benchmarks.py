@@ -73,6 +73,18 @@ def test_summary_is_mean_and_sample_std_over_seeds_at_the_requested_steps():
     assert [(r["variant"], r["per_seed"]) for r in only_seed_2] == [("A", [0.7])]
 
 
+def test_summary_rows_follow_the_requested_tasks_and_the_benchmarks_variants_not_the_finishing_order():
+    results = {"runs": [  # as two side-by-side runners finished them
+        _run("gap30", "off", 1, 0.2), _run("stock", "other", 1, 0.4), _run("stock", "off", 1, 0.3),
+        _run("stock", "VPWEM", 1, 0.9), _run("gap30", "VPWEM", 1, 0.8),
+    ]}
+    order = {"stock": ["VPWEM", "off"], "gap30": ["VPWEM", "off"]}
+    rows = runner.summarise(results, ["stock", "gap30"], steps=100, seeds=(1,), variants=order)
+    assert [(r["task"], r["variant"]) for r in rows] == [
+        ("stock", "VPWEM"), ("stock", "off"), ("stock", "other"), ("gap30", "VPWEM"), ("gap30", "off"),
+    ]
+
+
 def test_vpwem_family_variants_get_the_base_and_task_flags_their_config_has():
     task = runner.Task("t", "mikasa", {"cue_steps": 5}, ("--policy.max_history_frames=30",))
     assert task.env_flags() == ["--env.type=mikasa", "--env.cue_steps=5"]
