@@ -384,6 +384,7 @@ def summarise(
     for r in results["runs"]:
         if r["task"] in tasks and r["steps"] == steps and r["seed"] in seeds:
             rows.setdefault((r["task"], r["variant"]), []).append(r)
+
     def position(key: tuple[str, str]) -> tuple[int, int]:
         task, variant = key
         names = (variants or {}).get(task, [])
