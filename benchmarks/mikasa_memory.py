@@ -37,6 +37,8 @@ from pathlib import Path
 import runner
 from runner import Budget, Task, Variant
 
+from lerobot_vpwem.envs.mikasa import env_state_names
+
 from presets import PAPER_MEMORY_FLAGS, VPWEM_BN, VPWEM_BN_ENCODER_GRAD
 
 BUDGETS = {
@@ -85,13 +87,18 @@ def history_flags(frames: int, ratio: int = 5, sampling: str = "dense") -> tuple
     )
 
 
-def _mikasa_task(name: str, env: dict, flags: tuple[str, ...], cue_visible: bool = False, **fields) -> Task:
+CUBE_RECORD = len(env_state_names(1))  # features per cube in the environment state (position, visible)
+
+
+def _mikasa_task(
+    name: str, env: dict, flags: tuple[str, ...], cue_visible: bool = False, n_colours: int = 3, **fields
+) -> Task:
     """A MIKASA task or, with ``cue_visible``, its Markovian upper bound ``<name>_cue_visible``: the same task with
     the cued colour in every observation. Until the memory-off DP solves that, a low score on the task says the
     control setup or budget fails, not memory."""
     if cue_visible:
         name, env = f"{name}_cue_visible", {**env, "cue_visible": True}
-    return Task(name, "mikasa", env, flags, **fields)
+    return Task(name, "mikasa", env, flags, state_entities=(n_colours, CUBE_RECORD), **fields)
 
 
 def _gap_task(gap: int, cue_visible: bool = False) -> Task:
@@ -105,7 +112,7 @@ def _colours_task(n_colours: int, cue_visible: bool = False) -> Task:
     """``stock`` with ``n_colours`` cubes (``RememberColor{n}-VLA-v0``), or its upper bound."""
     return _mikasa_task(
         f"rc{n_colours}", {"task": f"RememberColor{n_colours}-VLA-v0"}, history_flags(25), cue_visible,
-        chance=1 / n_colours,
+        n_colours=n_colours, chance=1 / n_colours,
     )
 
 
@@ -116,7 +123,9 @@ TASKS = {
     **{name: _gap_task(gap) for name, gap in GAPS.items()},
     "gap30_cue_visible": _gap_task(30, cue_visible=True),  # gap30's Markovian upper bound
     **{task.name: task for task in (_colours_task(n, visible) for n in (5, 9) for visible in (False, True))},
-    "long": Task("long", "mikasa", {"task": "RememberColor3-Long-VLA-v0"}, history_flags(600, ratio=10, sampling="strided")),
+    "long": _mikasa_task(
+        "long", {"task": "RememberColor3-Long-VLA-v0"}, history_flags(600, ratio=10, sampling="strided")
+    ),
     "rgb": Task(
         "rgb",
         "mikasa",
@@ -128,6 +137,10 @@ TASKS = {
 VPWEM = Variant("DP-VPWEM")
 INPUT_CACHE = Variant("DP-VPWEM (input cache)", ("--policy.summary_cache_mode=input",))
 MEMORY_OFF = Variant("DP (memory off)", ("--policy.use_episodic_memory=false",))
+# With nine cubes the upper bound stays at 0.34-0.38 with twice the steps or four times the demos: the flat state
+# MLP must pair each cue colour with its cube's record separately. Read the cubes as a set the rest of the
+# state queries (nn/entity_state.py; docs/results/state_encoder_probe.md: better offline, 0.18 vs 0.34 here).
+MEMORY_OFF_ENTITIES = Variant("DP (memory off) + entity state", MEMORY_OFF.flags, entity_state=True)
 # The cue says which of the cubes that the working memory shows is the target: let the memory rewrite the
 # working-memory tokens before the denoiser reads them (Chi's condition encoder), as the state MLP does with
 # the cue in the upper bound.
@@ -182,7 +195,14 @@ MEMORY_FIXES = [
     VPWEM_BN_ENCODER_GRAD, VPWEM_NO_DROPOUT, VPWEM_DROPOUT_HALF, VPWEM_ENCODER_GRAD_GATE_RECON,
 ]
 VARIANTS = {
-    name: [VPWEM, *MEMORY_FIXES, *([INPUT_CACHE] if name in DELAY_TASKS else []), MEMORY_OFF] for name in TASKS
+    name: [
+        VPWEM,
+        *MEMORY_FIXES,
+        *([INPUT_CACHE] if name in DELAY_TASKS else []),
+        MEMORY_OFF,
+        *([MEMORY_OFF_ENTITIES] if task.state_entities else []),
+    ]
+    for name, task in TASKS.items()
 }
 
 
@@ -193,7 +213,7 @@ def delay_plot(summary: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(4.8, 3.4))
-    for variant in (VPWEM, *MEMORY_FIXES, INPUT_CACHE, MEMORY_OFF):
+    for variant in dict.fromkeys(variant for name in GAPS for variant in VARIANTS[name]):
         points = sorted(
             (GAPS[r["task"]], r["success_mean"], r["success_std"])
             for r in summary

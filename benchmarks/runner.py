@@ -45,6 +45,8 @@ class Task:
     env: dict = field(default_factory=dict)
     policy_flags: tuple[str, ...] = ()  # task-specific VPWEM-family flags (history length, ...)
     chance: float | None = None  # this task's chance success, over the benchmark's (e.g. 1/9 with nine choices)
+    # The environment state's object records (objects, features per object), for variants that read it as a set.
+    state_entities: tuple[int, int] | None = None
 
     def env_flags(self) -> list[str]:
         return [f"--env.type={self.env_type}", *(f"--env.{k}={v}" for k, v in self.env.items())]
@@ -64,6 +66,8 @@ class Variant:
     # Two-stage variants: flags of the stage-1 run (same seed, data and budget, trained first); its final
     # checkpoint is passed to this variant as `--policy.frozen_encoder_path`.
     stage1_flags: tuple[str, ...] | None = None
+    # Read the environment state as the task's object records (`--policy.state_entities`, nn/entity_state.py).
+    entity_state: bool = False
 
     def __post_init__(self):
         if "," in self.name:  # --variants is a comma-separated list of names
@@ -80,7 +84,15 @@ class Variant:
             return list(self.flags)
         fields = {f.name for f in dataclasses.fields(PreTrainedConfig.get_choice_class(self.policy_type))}
         shared = [flag for flag in (*base_flags, *task.policy_flags) if _policy_field(flag) in fields]
-        return [*shared, *self.flags]
+        return [*shared, *self._entity_flags(task), *self.flags]
+
+    def _entity_flags(self, task: Task) -> list[str]:
+        if not self.entity_state:
+            return []
+        if task.state_entities is None:
+            raise ValueError(f"variant {self.name!r} reads object records, but task {task.name!r} declares none")
+        objects, size = task.state_entities
+        return [f"--policy.state_entities={objects}", f"--policy.state_entity_size={size}"]
 
 
 def _policy_field(flag: str) -> str:

@@ -379,6 +379,26 @@ def test_every_mikasa_task_plots_one_over_its_number_of_cubes_as_chance():
     assert chances["rc9"] == pytest.approx(1 / 9) and chances["stock"] == pytest.approx(1 / 3)
 
 
+def test_every_mikasa_state_task_declares_its_cube_records_and_the_entity_row_hands_them_to_the_policy():
+    from lerobot_vpwem.envs.mikasa import env_state_names
+
+    variant = mikasa_memory.MEMORY_OFF_ENTITIES
+    for name, task in mikasa_memory.TASKS.items():
+        if task.env.get("obs_type", "agent_pos") != "agent_pos":  # rgb: no environment state, no entity row
+            assert task.state_entities is None and variant not in mikasa_memory.VARIANTS[name]
+            with pytest.raises(ValueError, match="declares none"):
+                variant.all_flags(mikasa_memory.BASE_FLAGS, task)
+            continue
+        n_colours, _ = parse_task(task.env.get("task", MikasaEnv().task))
+        objects, size = task.state_entities
+        names = env_state_names(n_colours, task.env.get("cue_visible", False))
+        assert objects == n_colours and names[objects * size - 1] == f"cube{n_colours - 1}_visible", name
+        assert variant in mikasa_memory.VARIANTS[name]
+        config = _parse_policy_flags(variant.all_flags(mikasa_memory.BASE_FLAGS, task))
+        assert (config.state_entities, config.state_entity_size) == task.state_entities
+        assert not config.use_episodic_memory
+
+
 def test_the_success_plot_lays_out_the_memory_fix_rows_long_names(tmp_path):
     """The headline row's 130-character name once made matplotlib give up laying out the panels (a warning)."""
     rows = [
@@ -547,15 +567,18 @@ def test_memory_probe_refuses_a_policy_without_episodic_memory(tmp_path):
         memory_probe.load_memory_policy(tmp_path / "model")
 
 
-def _mikasa_shaped_dataset(root: Path, cue_frames: int = 1, length: int = 10) -> None:
+def _mikasa_shaped_dataset(root: Path, cue_frames: int = 1, length: int = 10, cue_visible: bool = False) -> None:
     """Six episodes, two per cued colour: the cued cube alone visible at the centre for ``cue_frames``, then
-    all three at random places (MIKASA's state layout: per cube x, y, z, visible)."""
+    all three at random places (MIKASA's state layout: per cube x, y, z, visible; with ``cue_visible`` the cued
+    colour one-hot after them, as in the Markovian upper bound)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    names = [f"cube{k}_{f}" for k in range(3) for f in ("x", "y", "z", "visible")]
+    from lerobot_vpwem.envs.mikasa import env_state_names
+
+    names = env_state_names(3, cue_visible)
     features = {
-        "observation.state": {"dtype": "float32", "shape": (5,), "names": [f"s{i}" for i in range(5)]},
-        "observation.environment_state": {"dtype": "float32", "shape": (12,), "names": names},
+        "observation.state": {"dtype": "float32", "shape": (5,), "names": ["s0", "s1", "s2", "tcp_x", "tcp_y"]},
+        "observation.environment_state": {"dtype": "float32", "shape": (len(names),), "names": names},
         "action": {"dtype": "float32", "shape": (2,), "names": ["a0", "a1"]},
     }
     dataset = LeRobotDataset.create("local/mikasa_shaped", 10, features=features, root=root, use_videos=False)
@@ -568,9 +591,10 @@ def _mikasa_shaped_dataset(root: Path, cue_frames: int = 1, length: int = 10) ->
                 cubes[cued] = (0.0, 0.0, 0.5, 1.0)
             else:
                 cubes[:, :3], cubes[:, 3] = rng.uniform(-1, 1, (3, 3)), 1.0
+            cue = np.eye(3, dtype=np.float32)[cued] if cue_visible else np.zeros(0, np.float32)
             dataset.add_frame({
                 "observation.state": 0.01 * rng.normal(size=5).astype(np.float32),
-                "observation.environment_state": cubes.reshape(-1),
+                "observation.environment_state": np.concatenate([cubes.reshape(-1), cue]),
                 "action": rng.normal(size=2).astype(np.float32),
                 "task": "remember the colour",
             })
@@ -581,12 +605,13 @@ def _mikasa_shaped_dataset(root: Path, cue_frames: int = 1, length: int = 10) ->
 def _save_mikasa_shaped_policy(path: Path, dataset_root: Path, **overrides) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
-    config = tiny_config(**overrides)
-    config.input_features["observation.environment_state"] = PolicyFeature(FeatureType.ENV, (12,))
-    stats = {key: {"min": -torch.ones(n), "max": torch.ones(n)} for key, n in (
-        ("observation.state", 5), ("observation.environment_state", 12), ("action", 2))}
-    torch.manual_seed(0)
     meta = LeRobotDatasetMetadata("local/mikasa_shaped", root=dataset_root)
+    env_dim = meta.features["observation.environment_state"]["shape"][0]
+    config = tiny_config(**overrides)
+    config.input_features["observation.environment_state"] = PolicyFeature(FeatureType.ENV, (env_dim,))
+    stats = {key: {"min": -torch.ones(n), "max": torch.ones(n)} for key, n in (
+        ("observation.state", 5), ("observation.environment_state", env_dim), ("action", 2))}
+    torch.manual_seed(0)
     for part in (VpwemPolicy(config, dataset_meta=meta), *make_pre_post_processors(config, dataset_stats=stats)):
         part.save_pretrained(path)
 
@@ -653,6 +678,53 @@ def test_mikasa_memory_probe_measures_the_loss_at_every_frame_with_the_same_draw
 def test_mikasa_memory_probe_refuses_a_dataset_without_cube_flags():
     with pytest.raises(SystemExit, match="cube\\*_visible"):
         mikasa_memory_probe.cued_colour_column(["nut_x", "nut_y"])
+
+
+def test_state_encoder_probe_regresses_the_cued_cube_from_the_gripper_on_held_out_episodes(tmp_path):
+    import state_encoder_probe
+
+    _mikasa_shaped_dataset(tmp_path / "data", cue_visible=True)
+    frames = state_encoder_probe.load_frames(tmp_path / "data", heldout_every=3)  # episodes 0 and 3 held out
+    (train_inputs, train_target), (_, heldout_target) = frames["train"], frames["heldout"]
+    assert (len(train_target), len(heldout_target)) == (4 * 9, 2 * 9)  # the cue frame of each episode is left out
+    torch.testing.assert_close(train_target.mean(0), torch.zeros(2), atol=1e-5, rtol=0)
+    # The cued cube's position (the gripper barely moves here) read from the normalised inputs: not another cube's.
+    env = train_inputs["observation.environment_state"]
+    picked = env[:, :12].unflatten(1, (3, 4))[torch.arange(len(env)), env[:, 12:].argmax(1), :2]  # (F, 2)
+    for axis in range(2):
+        assert torch.corrcoef(torch.stack([train_target[:, axis], picked[:, axis]]))[0, 1] > 0.99
+    assert state_encoder_probe.main(
+        ["--dataset", str(tmp_path / "data"), "--steps", "20", "--eval-every", "10", "--seeds", "1,2",
+         "--heldout-every", "3", "--dim", "16", "--out", str(tmp_path / "out")]
+    ) is None
+    runs = json.loads((tmp_path / "out" / "probe.json").read_text())["runs"]
+    assert [(run["encoder"], run["seed"]) for run in runs] == [
+        ("flat MLP", 1), ("flat MLP", 2), ("entity state", 1), ("entity state", 2)
+    ]
+    assert all(len(run["curve"]) == 2 and run["heldout"] == run["curve"][-1]["heldout"] for run in runs)
+    assert "| entity state |" in (tmp_path / "out" / "probe.md").read_text()
+    # The linear read-out of a trained encoder: exact from features that hold the cued cube and the gripper,
+    # the mean's error from features that hold nothing.
+    def holds_the_answer(inputs):  # each cube's normalised (x, y) gated by its cue flag, the cue, the gripper
+        env, state = inputs["observation.environment_state"], inputs["observation.state"]
+        cue = (env[:, 12:] > 0).float()  # (F, 3) one-hot (normalised to -1 / 1)
+        gated = env[:, :12].unflatten(1, (3, 4))[..., :2] * cue[..., None]  # (F, 3, 2)
+        return torch.cat([gated.flatten(1), cue, state[:, 3:5]], dim=1)
+
+    frames = state_encoder_probe.load_frames(tmp_path / "data", heldout_every=5)  # every colour cued in training
+    assert state_encoder_probe.linear_readout(frames, holds_the_answer)["heldout"] < 1e-6
+    constant = state_encoder_probe.linear_readout(frames, lambda inputs: torch.zeros(len(inputs["observation.state"]), 4))
+    assert constant["train"] == pytest.approx(1.0, abs=0.05)
+    _save_mikasa_shaped_policy(tmp_path / "model", tmp_path / "data")
+    assert state_encoder_probe.main(
+        ["--dataset", str(tmp_path / "data"), "--steps", "0", "--heldout-every", "3", "--policy-path",
+         str(tmp_path / "model"), "--out", str(tmp_path / "readout")]
+    ) is None
+    (readout,) = json.loads((tmp_path / "readout" / "probe.json").read_text())["readouts"]
+    assert readout["policy"] == str(tmp_path / "model") and 0 <= readout["train"] <= readout["heldout"] + 1
+    _mikasa_shaped_dataset(tmp_path / "hidden_cue")
+    with pytest.raises(SystemExit, match="cue_visible"):
+        state_encoder_probe.load_frames(tmp_path / "hidden_cue", heldout_every=3)
 
 
 @pytest.mark.slow

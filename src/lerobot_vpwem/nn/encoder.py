@@ -7,10 +7,14 @@ from lerobot.policies.diffusion.modeling_diffusion import DiffusionRgbEncoder
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 from torch import Tensor, nn
 
+from lerobot_vpwem.nn.entity_state import EntityStateEncoder
+from lerobot_vpwem.nn.mlp import mish_mlp
+
 
 class ObservationEncoder(nn.Module):
     """One ResNet + spatial-softmax encoder per camera (LeRobot's ``DiffusionRgbEncoder``: GroupNorm, random
-    crop in training, centre crop in eval), an MLP on the concatenated state vectors, and a fusion MLP.
+    crop in training, centre crop in eval), an MLP on the concatenated state vectors (or, with
+    ``state_entities``, the entity encoder of ``nn/entity_state.py``), and a fusion MLP.
 
     State-only datasets simply have no camera branch.
     """
@@ -24,11 +28,24 @@ class ObservationEncoder(nn.Module):
         ]
         self.cameras = nn.ModuleList([DiffusionRgbEncoder(config) for _ in self.image_keys])
         low_dim = sum(config.input_features[key].shape[0] for key in self.low_dim_keys)
-        self.low_dim_mlp = (
-            nn.Sequential(nn.Linear(low_dim, dim), nn.Mish(), nn.Linear(dim, dim)) if self.low_dim_keys else None
-        )
-        fused = sum(cam.feature_dim for cam in self.cameras) + (dim if self.low_dim_keys else 0)
-        self.fuse = nn.Sequential(nn.Linear(fused, dim), nn.Mish(), nn.Linear(dim, dim))
+        self.low_dim_mlp = self.entity_state = None
+        low_dim_features = 0
+        if config.state_entities:
+            robot = config.robot_state_feature
+            self.entity_state = EntityStateEncoder(
+                robot.shape[0] if robot else 0,
+                config.env_state_feature.shape[0],
+                config.state_entities,
+                config.state_entity_size,
+                dim,
+                config.state_entity_heads,
+            )
+            low_dim_features = self.entity_state.feature_dim
+        elif self.low_dim_keys:
+            self.low_dim_mlp = mish_mlp(low_dim, dim)
+            low_dim_features = dim
+        fused = sum(cam.feature_dim for cam in self.cameras) + low_dim_features
+        self.fuse = mish_mlp(fused, dim)
 
     @property
     def input_keys(self) -> list[str]:
@@ -37,6 +54,8 @@ class ObservationEncoder(nn.Module):
     def forward(self, observation: dict[str, Tensor]) -> Tensor:
         """observation: key -> (N, ...) for one frame per row (images (N, C, H, W), states (N, d)). Returns (N, D)."""
         features = [camera(observation[key]) for key, camera in zip(self.image_keys, self.cameras, strict=True)]
-        if self.low_dim_mlp is not None:
+        if self.entity_state is not None:
+            features.append(self.entity_state(observation.get(OBS_STATE), observation[OBS_ENV_STATE]))
+        elif self.low_dim_mlp is not None:
             features.append(self.low_dim_mlp(torch.cat([observation[key] for key in self.low_dim_keys], dim=-1)))
         return self.fuse(torch.cat(features, dim=-1))

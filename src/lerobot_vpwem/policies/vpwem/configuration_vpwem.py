@@ -110,6 +110,16 @@ class MemoryPolicyConfig(PreTrainedConfig):
     crop_ratio: float = 0.9  # crop_shape = ratio * image size unless crop_shape is given
     crop_shape: tuple[int, int] | None = None
     crop_is_random: bool = True
+    # Read `observation.environment_state` as a set of objects: its first `state_entities` x `state_entity_size`
+    # features are one record per object (e.g. position + visibility), each encoded by one shared MLP plus a
+    # learned slot embedding and queried, with `state_entity_heads`-head cross-attention, by the rest of the state
+    # (robot state, trailing environment features). 0 = one MLP over the concatenated state (LeRobot's DP). With
+    # a selector that picks one of several objects (a cue colour among nine cubes) the shared record encoder
+    # generalises to new layouts where the flat MLP does not (offline regression), but as the diffusion policy's
+    # state path it scored lower on MIKASA RememberColor9 with the cue visible (0.18 vs 0.34; nn/entity_state.py).
+    state_entities: int = 0
+    state_entity_size: int = 0
+    state_entity_heads: int = 4
 
     # --- Contextual memory compressor -------------------------------------------------------------
     use_episodic_memory: bool = True  # False: the plain transformer DP with the same denoiser
@@ -264,6 +274,14 @@ class MemoryPolicyConfig(PreTrainedConfig):
         )
         _require(self.compressor_layers >= 1, "`compressor_layers` must be >= 1.")
         _require(self.n_memory_tokens >= 1, "`n_memory_tokens` must be >= 1.")
+        _require(self.state_entities >= 0, f"`state_entities` must be >= 0, got {self.state_entities}.")
+        _require(
+            (self.state_entities > 0) == (self.state_entity_size > 0),
+            f"`state_entities` ({self.state_entities}) and `state_entity_size` ({self.state_entity_size}) go together: "
+            "set both (objects x features per object) or neither.",
+        )
+        if self.state_entities:
+            _require_divides("state_entity_heads", self.state_entity_heads, self.dim_model)
         _require(self.condition_layers >= 0, f"`condition_layers` must be >= 0, got {self.condition_layers}.")
         if self.condition_layers > 0:
             _require_divides("condition_heads", self.condition_heads, self.dim_model)
@@ -435,6 +453,11 @@ class MemoryPolicyConfig(PreTrainedConfig):
                 "VPWEM needs at least one input among `observation.state`, `observation.environment_state` "
                 "and `observation.image(s).*`; the dataset's input features are "
                 f"{sorted(self.input_features)}."
+            )
+        if self.state_entities and self.env_state_feature is None:
+            raise ValueError(
+                f"`state_entities={self.state_entities}` splits `observation.environment_state` into object records, "
+                f"and this dataset has none (its inputs: {sorted(self.input_features)}): set `--policy.state_entities=0`."
             )
         if self.observation_reconstruction_weight is None:
             self.observation_reconstruction_weight = self.memory_recipe.reconstruction_weight if low_dim else 0.0

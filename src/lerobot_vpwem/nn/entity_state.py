@@ -1,0 +1,51 @@
+"""Low-dimensional state read as a set of entity records (one per object) that the rest of the state queries.
+
+A flat MLP over the concatenated state must learn a separate circuit for every pairing of a selector (a cue
+colour, a goal id) with the entity it picks, from the layouts the demos happen to show. Every entity here goes
+through the same MLP (plus a learned slot embedding, which tells them apart), so what the reader learns about one
+entity holds for all. Measured on MIKASA RememberColor9 with the cue visible (docs/results/state_encoder_probe.md):
+regressing "cued cube minus gripper" from one frame, it generalises to held-out layouts (0.006 of the target
+variance against the flat MLP's 0.28); as the state path of the diffusion policy (12,000 steps, one seed) it
+scored 0.18 against the flat MLP's 0.34, so it is off by default.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from lerobot_vpwem.nn.mlp import mish_mlp
+
+
+class EntityStateEncoder(nn.Module):
+    """``environment_state``'s first ``n_entities * entity_size`` features are ``n_entities`` records of
+    ``entity_size`` features each; the context (the robot state and any trailing environment features) queries
+    them with multi-head cross-attention. Output: [context embedding, attended entities], (N, 2 * dim)."""
+
+    def __init__(self, robot_dim: int, env_dim: int, n_entities: int, entity_size: int, dim: int, heads: int):
+        super().__init__()
+        self.entities_dim = n_entities * entity_size
+        if self.entities_dim > env_dim:
+            raise ValueError(
+                f"`state_entities` x `state_entity_size` = {n_entities} x {entity_size} = {self.entities_dim} "
+                f"features, but `observation.environment_state` has {env_dim}: set them to the dataset's layout."
+            )
+        self.n_entities, self.entity_size = n_entities, entity_size
+        self.entity = mish_mlp(entity_size, dim)
+        self.slot = nn.Parameter(torch.randn(n_entities, dim))  # unit scale: slots must be told apart at init
+        context_dim = robot_dim + env_dim - self.entities_dim
+        self.context = mish_mlp(context_dim, dim) if context_dim else None
+        self.query = nn.Parameter(torch.zeros(dim))  # the whole query when there is no context
+        self.attend = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.feature_dim = 2 * dim
+
+    def forward(self, robot_state: Tensor | None, env_state: Tensor) -> Tensor:
+        """robot_state (N, robot_dim) or None, env_state (N, env_dim). Returns (N, 2 * dim)."""
+        records = env_state[:, : self.entities_dim].unflatten(1, (self.n_entities, self.entity_size))  # (N, E, k)
+        tokens = self.entity(records) + self.slot  # (N, E, dim)
+        context_inputs = [x for x in (robot_state, env_state[:, self.entities_dim :]) if x is not None]
+        query = self.query.expand(len(env_state), -1)  # (N, dim)
+        if self.context is not None:
+            query = query + self.context(torch.cat(context_inputs, dim=-1))
+        attended, _ = self.attend(query[:, None], tokens, tokens, need_weights=False)  # (N, 1, dim)
+        return torch.cat([query, attended[:, 0]], dim=-1)

@@ -1,0 +1,75 @@
+"""The entity state encoder: objects share one record encoder, the context picks among them, bad layouts fail."""
+
+import pytest
+import torch
+from lerobot.configs import FeatureType, PolicyFeature
+
+from lerobot_vpwem.nn.entity_state import EntityStateEncoder
+from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy
+
+from helpers import STATE_DIM, history_batch, tiny_config
+
+OBJECTS, RECORD, EXTRA = 3, 4, 2  # three object records of four features, then two other environment features
+ENV_DIM = OBJECTS * RECORD + EXTRA
+
+
+def entity_config(**overrides):
+    features = {
+        "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
+        "observation.environment_state": PolicyFeature(FeatureType.ENV, (ENV_DIM,)),
+    }
+    layout = dict(input_features=features, state_entities=OBJECTS, state_entity_size=RECORD)
+    return tiny_config(**{**layout, **overrides})
+
+
+def test_every_object_goes_through_the_same_record_encoder_and_its_slot_tells_it_apart():
+    torch.manual_seed(0)
+    encoder = EntityStateEncoder(STATE_DIM, ENV_DIM, OBJECTS, RECORD, dim=16, heads=2)
+    robot, env = torch.randn(6, STATE_DIM), torch.randn(6, ENV_DIM)
+    out = encoder(robot, env)
+    assert out.shape == (6, 2 * 16)
+    order = torch.tensor([2, 0, 1])
+    records = env[:, : OBJECTS * RECORD].unflatten(1, (OBJECTS, RECORD))[:, order].flatten(1)
+    swapped = torch.cat([records, env[:, OBJECTS * RECORD :]], dim=1)
+    assert not torch.allclose(encoder(robot, swapped), out, atol=1e-4)  # slots differ: order matters
+    with torch.no_grad():
+        encoder.slot.copy_(encoder.slot[order])  # the same objects in the same slots as before
+    torch.testing.assert_close(encoder(robot, swapped), out)
+
+
+def test_the_rest_of_the_state_decides_which_object_is_read():
+    torch.manual_seed(0)
+    encoder = EntityStateEncoder(STATE_DIM, ENV_DIM, OBJECTS, RECORD, dim=16, heads=2)
+    robot, env = torch.randn(1, STATE_DIM), torch.randn(1, ENV_DIM)
+    other = env.clone()
+    other[:, OBJECTS * RECORD :] += 3.0  # only the trailing (non-object) features change
+    attended = slice(16, 32)
+    assert not torch.allclose(encoder(robot, env)[:, attended], encoder(robot, other)[:, attended], atol=1e-3)
+    without_context = EntityStateEncoder(0, OBJECTS * RECORD, OBJECTS, RECORD, dim=16, heads=2)
+    assert without_context(None, env[:, : OBJECTS * RECORD]).shape == (1, 32)  # a learned query alone
+
+
+def test_a_policy_with_entity_state_trains_its_record_encoder_instead_of_the_flat_mlp():
+    torch.manual_seed(0)
+    policy = VpwemPolicy(entity_config())
+    policy.config.dataset_fps = 10  # history_batch's time stamps
+    assert policy.model.encoder.low_dim_mlp is None
+    episodes = {
+        "observation.state": torch.randn(4, 30, STATE_DIM),
+        "observation.environment_state": torch.randn(4, 30, ENV_DIM),
+    }
+    loss, _ = policy(history_batch(policy.config, episodes, torch.randint(0, 30, (4,))))
+    loss.backward()
+    assert policy.model.encoder.entity_state.entity[0].weight.grad.abs().sum() > 0
+    assert policy.model.encoder.entity_state.slot.grad.abs().sum() > 0
+
+
+def test_bad_entity_layouts_are_refused_with_the_fix():
+    with pytest.raises(ValueError, match="go together"):
+        tiny_config(state_entities=3)
+    with pytest.raises(ValueError, match="state_entity_heads"):
+        entity_config(state_entity_heads=5)
+    with pytest.raises(ValueError, match=r"3 x 5 = 15 features, but `observation.environment_state` has 14"):
+        VpwemPolicy(entity_config(state_entity_size=5))
+    with pytest.raises(ValueError, match="state_entities=0"):
+        VpwemPolicy(tiny_config(state_entities=3, state_entity_size=4))  # no environment state at all
