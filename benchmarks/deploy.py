@@ -115,6 +115,9 @@ def run(budget: str, workdir: Path, log_dir: Path) -> dict:
         "record": {
             "episodes": len(recorded),
             "expert_success": float(np.mean([e["success"] for e in recorded])),
+            "cut_episodes": sum(e["cut"] for e in recorded),
+            # the expert's failures in episodes it could finish: a loop slower than fps cuts an episode short
+            "failed_uncut_episodes": sum(not e["success"] and not e["cut"] for e in recorded),
             "dataset_vs_robot_max_abs_diff": alignment_error(recorded, recorded_states),
         },
         "rollout": {
@@ -141,7 +144,8 @@ def markdown(result: dict) -> str:
     rec, out, rep = result["record"], result["rollout"], result["replay"]
     lat = out["latency_ms"]
     rows = [
-        ("lerobot-record", f"{rec['episodes']} episodes, expert success {rec['expert_success']:.2f}, dataset = robot log "
+        ("lerobot-record", f"{rec['episodes']} episodes, expert success {rec['expert_success']:.2f} "
+                           f"({rec['cut_episodes']} cut), dataset = robot log "
                            f"(max abs diff {rec['dataset_vs_robot_max_abs_diff']:.1e})"),
         ("lerobot-train", f"{result['seconds']['lerobot-train']} s"),
         ("lerobot-rollout", f"success **{out['success']:.2f}** over {out['episodes']} episodes, {out['cut_episodes']} cut; "

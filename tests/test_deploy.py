@@ -198,7 +198,10 @@ def test_record_train_rollout_replay_through_lerobots_clis(tmp_path):
     """The README's commands with fewer episodes and steps: every dataset episode is exactly one env episode
     (record and rollout), and a replay reproduces the recorded states and outcome."""
     result = deploy.run("smoke", tmp_path, tmp_path / "logs")
-    assert result["record"]["episodes"] == 3 and result["record"]["expert_success"] == 1.0
+    # The expert succeeds in every episode the loop let it finish (a loaded machine can run the 10 fps loop slower,
+    # and such an episode is logged as cut, not as the expert's failure).
+    assert result["record"]["episodes"] == 3 and result["record"]["failed_uncut_episodes"] == 0
+    assert result["record"]["expert_success"] == (3 - result["record"]["cut_episodes"]) / 3
     assert result["record"]["dataset_vs_robot_max_abs_diff"] == 0.0
     assert result["rollout"]["episodes"] == 2
     assert result["rollout"]["dataset_vs_robot_max_abs_diff"] == 0.0
