@@ -37,7 +37,7 @@ from pathlib import Path
 import runner
 from runner import Budget, Task, Variant
 
-from lerobot_vpwem.envs.mikasa import env_state_names
+from lerobot_vpwem.envs.mikasa import CUBE_FEATURES
 
 from presets import PAPER_MEMORY_FLAGS, VPWEM_BN, VPWEM_BN_ENCODER_GRAD
 
@@ -87,9 +87,6 @@ def history_flags(frames: int, ratio: int = 5, sampling: str = "dense") -> tuple
     )
 
 
-CUBE_RECORD = len(env_state_names(1))  # features per cube in the environment state (position, visible)
-
-
 def _mikasa_task(
     name: str, env: dict, flags: tuple[str, ...], cue_visible: bool = False, n_colours: int = 3, **fields
 ) -> Task:
@@ -98,7 +95,7 @@ def _mikasa_task(
     control setup or budget fails, not memory."""
     if cue_visible:
         name, env = f"{name}_cue_visible", {**env, "cue_visible": True}
-    return Task(name, "mikasa", env, flags, state_entities=(n_colours, CUBE_RECORD), **fields)
+    return Task(name, "mikasa", env, flags, state_entities=(n_colours, len(CUBE_FEATURES)), **fields)
 
 
 def _gap_task(gap: int, cue_visible: bool = False) -> Task:

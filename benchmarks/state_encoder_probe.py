@@ -33,26 +33,25 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from checkpoints import load_policy
 from lerobot_cli import command_line
+from mikasa_memory_probe import cued_colour_column
 from torch import Tensor, nn
 
+from lerobot_vpwem.envs.mikasa import CUBE_FEATURES
 from lerobot_vpwem.nn.encoder import ObservationEncoder
 from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig
-
-CUBE_RECORD = ("x", "y", "z", "visible")
-
 
 def load_frames(root: Path, heldout_every: int) -> dict:
     """Normalised inputs and standardised targets of every frame with all cubes visible, split by episode."""
     dataset = LeRobotDataset(root.name, root=root)
     names = {key: dataset.meta.features[key]["names"] for key in (OBS_STATE, OBS_ENV_STATE)}
-    n_cubes = sum(name.endswith("_visible") for name in names[OBS_ENV_STATE])
+    n_cubes = len(cued_colour_column(names[OBS_ENV_STATE]))
     cue_columns = [names[OBS_ENV_STATE].index(f"cue_{k}") for k in range(n_cubes) if f"cue_{k}" in names[OBS_ENV_STATE]]
     if len(cue_columns) != n_cubes:
         raise SystemExit(f"{root} has no cue one-hot (cue_0..cue_{n_cubes - 1}): pass a `*_cue_visible` dataset.")
     table = dataset.hf_dataset.with_format("torch")[:]  # every frame, column -> tensor
     raw = {key: table[key].float() for key in (OBS_STATE, OBS_ENV_STATE)}  # (F, d)
     env = raw[OBS_ENV_STATE]
-    cubes = env[:, : n_cubes * len(CUBE_RECORD)].unflatten(1, (n_cubes, len(CUBE_RECORD)))  # (F, n, 4)
+    cubes = env[:, : n_cubes * len(CUBE_FEATURES)].unflatten(1, (n_cubes, len(CUBE_FEATURES)))  # (F, n, 4)
     cued = env[:, cue_columns].argmax(1)  # (F,)
     tcp = raw[OBS_STATE][:, [names[OBS_STATE].index("tcp_x"), names[OBS_STATE].index("tcp_y")]]
     target = cubes[torch.arange(len(env)), cued, :2] - tcp  # (F, 2)
@@ -85,7 +84,7 @@ def make_model(features: dict[str, int], n_cubes: int, entities: bool, dim: int)
         device="cpu",
         dim_model=dim,
         state_entities=n_cubes if entities else 0,
-        state_entity_size=len(CUBE_RECORD) if entities else 0,
+        state_entity_size=len(CUBE_FEATURES) if entities else 0,
     )
     return nn.Sequential(ObservationEncoder(config), nn.Linear(dim, 2))  # frames -> (N, D) -> (N, 2)
 
@@ -117,10 +116,10 @@ def linear_readout(frames: dict, encoder: nn.Module) -> dict:
     """Least-squares linear map (with bias) from the frozen encoder's embeddings of the training frames to the
     target; its MSE on training and held-out frames."""
     with torch.no_grad():
+        # (F, D + 1): the embedding and a constant
         features = {
-            name: nn.functional.pad(encoder(inputs), (0, 1), value=1.0) for name, (inputs, _) in
-            ((name, frames[name]) for name in ("train", "heldout"))
-        }  # (F, D + 1): the embedding and a constant
+            name: nn.functional.pad(encoder(frames[name][0]), (0, 1), value=1.0) for name in ("train", "heldout")
+        }
         weights = torch.linalg.lstsq(features["train"], frames["train"][1]).solution  # (D + 1, 2)
         return {name: float(((features[name] @ weights - frames[name][1]) ** 2).mean()) for name in features}
 

@@ -100,8 +100,11 @@ def parse_task(task: str) -> tuple[int, bool]:
     raise ValueError(f"unsupported MIKASA task {task!r}; expected one of {TASKS}")
 
 
+CUBE_FEATURES = ("x", "y", "z", "visible")  # one cube's record in ``environment_state``
+
+
 def env_state_names(n_colours: int, cue_visible: bool = False) -> list[str]:
-    cubes = [f"cube{k}_{f}" for k in range(n_colours) for f in ("x", "y", "z", "visible")]
+    cubes = [f"cube{k}_{f}" for k in range(n_colours) for f in CUBE_FEATURES]
     return cubes + ([f"cue_{k}" for k in range(n_colours)] if cue_visible else [])
 
 
