@@ -10,10 +10,15 @@ Tasks: ``gap30`` (MIKASA RememberColor3, cue 5 steps, 30-step delay, 55 steps: t
 L = 32 window at every choice step but the first) and ``reacher`` (the MuJoCo Reacher memory smoke task;
 all rows but LeRobot diffusion, which needs an image or ``observation.environment_state``).
 
-    python benchmarks/baselines.py                  # quick budget, both tasks, all rows
-    python benchmarks/baselines.py --tasks gap30 --variants "DP-VPWEM,DP (L=2)"
+On ``gap30`` the table is the MIKASA benchmark's (``mikasa_memory.py``) extended: the same task, data, flags and
+trainer, and the same default ``--out``, so the runs both record are trained once. Its DP at L = 2 is the MIKASA
+row ``DP (memory off)``, and it adds the MIKASA headline row (DP-VPWEM with the memory fixes) next to the paper's
+recipe (``DP-VPWEM``).
 
-Writes ``--out`` (default ``outputs/bench_baselines``): results.json, summary.json, results.md, success.png.
+    python benchmarks/baselines.py --tasks gap30 --steps 12000    # the MIKASA gap30 budget, all rows, 3 seeds
+    python benchmarks/baselines.py --tasks reacher --variants "DP-VPWEM,DP (L=2)"
+
+Writes ``--out`` (default ``outputs/bench_mikasa``): results.json, summary.json, results.md, success.png.
 """
 
 from __future__ import annotations
@@ -57,17 +62,26 @@ ROWS = [
 ]
 # LeRobot's diffusion needs an image or `observation.environment_state`; the Reacher task has only a state.
 ROWS_WITHOUT_DIFFUSION = [row for row in ROWS if row.policy_type != "diffusion"]
-VARIANTS = {"gap30": ROWS, "reacher": ROWS_WITHOUT_DIFFUSION}
+# gap30: DP at L = 2 is the MIKASA benchmark's memory-off row (the same flags: L = 2 is the default), and the
+# MIKASA headline recipe joins the paper's DP-VPWEM.
+DP_VPWEM = next(row for row in ROWS if row.name == "DP-VPWEM")
+GAP30_ROWS = [
+    *(mikasa_memory.MEMORY_OFF if row.name == "DP (L=2)" else row for row in ROWS[: ROWS.index(DP_VPWEM) + 1]),
+    mikasa_memory.VPWEM_ENCODER_GRAD_GATE_RECON,
+    *ROWS[ROWS.index(DP_VPWEM) + 1 :],
+]
+VARIANTS = {"gap30": GAP30_ROWS, "reacher": ROWS_WITHOUT_DIFFUSION}
 
 
 BENCHMARK = runner.Benchmark(
     title="Baselines vs DP-VPWEM / MaIL-VPWEM",
     description=__doc__,
-    default_out="outputs/bench_baselines",
+    default_out=mikasa_memory.BENCHMARK.default_out,
     budgets=BUDGETS,
     tasks=TASKS,
     variants=VARIANTS,
     base_flags=BASE_FLAGS,
+    trainer=mikasa_memory.BENCHMARK.trainer,
 )
 
 

@@ -298,6 +298,26 @@ def test_cue_recall_baselines_task_puts_the_cue_out_of_every_window():
     assert longest_window == 32 and cue_recall.env["go_step"] - longest_window >= cue_recall.env["cue_steps"]
 
 
+def test_gap30_baselines_reuse_the_mikasa_benchmarks_runs():
+    """On gap30 the baselines table extends the MIKASA benchmark: a row both define (DP at L = 2 is the memory-off
+    row, the headline recipe, the paper's DP-VPWEM) is the same run, found by name in the shared ``--out``, so it
+    must build the same flags with the same trainer, or the table would report a run trained another way."""
+    task = baselines.TASKS["gap30"]
+    assert task is mikasa_memory.TASKS["gap30"]
+    mikasa_rows = {v.name: v for v in mikasa_memory.VARIANTS["gap30"]}
+    shared = [v for v in baselines.VARIANTS["gap30"] if v.name in mikasa_rows]
+    assert {v.name for v in shared} >= {
+        "DP (memory off)", "DP-VPWEM", mikasa_memory.VPWEM_ENCODER_GRAD_GATE_RECON.name
+    }
+    for row in shared:
+        mikasa_row = mikasa_rows[row.name]
+        assert row.policy_type == mikasa_row.policy_type
+        assert row.all_flags(baselines.BASE_FLAGS, task) == mikasa_row.all_flags(mikasa_memory.BASE_FLAGS, task)
+    assert "DP (L=2)" not in {v.name for v in baselines.VARIANTS["gap30"]}  # it is the memory-off row there
+    for field in ("default_out", "trainer"):
+        assert getattr(baselines.BENCHMARK, field) == getattr(mikasa_memory.BENCHMARK, field)
+
+
 def _benchmark(script: str, out: Path, *args: str) -> dict:
     result = subprocess.run(
         [sys.executable, str(REPO / "benchmarks" / script), "--budget", "smoke", "--out", str(out), *args],
