@@ -136,8 +136,16 @@ INPUT_CACHE = Variant("DP-VPWEM (input cache)", ("--policy.summary_cache_mode=in
 MEMORY_OFF = Variant("DP (memory off)", ("--policy.use_episodic_memory=false",))
 # With nine cubes the upper bound stays at 0.34-0.38 with twice the steps or four times the demos: the flat state
 # MLP must pair each cue colour with its cube's record separately. Read the cubes as a set the rest of the
-# state queries (nn/entity_state.py; docs/results/state_encoder_probe.md: better offline, 0.18 vs 0.34 here).
-MEMORY_OFF_ENTITIES = Variant("DP (memory off) + entity state", MEMORY_OFF.flags, entity_state=True)
+# state queries (nn/entity_state.py; docs/results/state_encoder_probe.md: better offline, 0.18 vs 0.34 here
+# with the slot embedding in the attention's values too, as first built: its attention settled on fixed slots).
+MEMORY_OFF_ENTITIES_SLOT_VALUES = Variant("DP (memory off) + entity state", MEMORY_OFF.flags, entity_state=True)
+# The slot embedding in the keys only: the attended vector is the records' content, so the loss's gradient on
+# which cube to read comes from where the cubes are, not from their random slot embeddings.
+MEMORY_OFF_ENTITIES = Variant(
+    "DP (memory off) + entity state (slot in keys)",
+    (*MEMORY_OFF.flags, "--policy.state_entity_slots=keys"),
+    entity_state=True,
+)
 # The cue says which of the cubes that the working memory shows is the target: let the memory rewrite the
 # working-memory tokens before the denoiser reads them (Chi's condition encoder), as the state MLP does with
 # the cue in the upper bound.
@@ -197,7 +205,7 @@ VARIANTS = {
         *MEMORY_FIXES,
         *([INPUT_CACHE] if name in DELAY_TASKS else []),
         MEMORY_OFF,
-        *([MEMORY_OFF_ENTITIES] if task.state_entities else []),
+        *([MEMORY_OFF_ENTITIES_SLOT_VALUES, MEMORY_OFF_ENTITIES] if task.state_entities else []),
     ]
     for name, task in TASKS.items()
 }

@@ -2,7 +2,8 @@
 
 With the cue visible (a ``*_cue_visible`` dataset: the cued colour one-hot in every observation), the direction
 from the gripper to the cued cube is a function of one frame. This probe trains the policy's own
-``ObservationEncoder`` (the flat state MLP, or the entity encoder with ``state_entities``) plus one linear layer
+``ObservationEncoder`` (the flat state MLP, or the entity encoder with ``state_entities``, its slot embedding
+in the attention's keys and values or in the keys only: ``ENCODERS``) plus one linear layer
 to regress it, (x, y) of the cued cube minus (x, y) of the gripper, standardised, from single normalised frames
 (min-max to [-1, 1] with the dataset's stats, as the policy's preprocessor does) of the frames after the cubes
 reappear, and reports the mean squared error on training episodes and on held-out episodes (every
@@ -74,7 +75,16 @@ def load_frames(root: Path, heldout_every: int) -> dict:
     }
 
 
-def make_model(features: dict[str, int], n_cubes: int, entities: bool, dim: int) -> nn.Module:
+# encoder name -> how it reads the state (None: the flat MLP; else `state_entity_slots`)
+ENCODERS = {
+    "flat MLP": None,
+    "entity state (slot in keys and values)": "keys_values",
+    "entity state (slot in keys)": "keys",
+}
+
+
+def make_model(features: dict[str, int], n_cubes: int, entity_slots: str | None, dim: int) -> nn.Module:
+    entities = entity_slots is not None
     config = VpwemConfig(
         input_features={
             OBS_STATE: PolicyFeature(FeatureType.STATE, (features[OBS_STATE],)),
@@ -85,6 +95,7 @@ def make_model(features: dict[str, int], n_cubes: int, entities: bool, dim: int)
         dim_model=dim,
         state_entities=n_cubes if entities else 0,
         state_entity_size=len(CUBE_FEATURES) if entities else 0,
+        **({"state_entity_slots": entity_slots} if entities else {}),
     )
     return nn.Sequential(ObservationEncoder(config), nn.Linear(dim, 2))  # frames -> (N, D) -> (N, 2)
 
@@ -95,9 +106,9 @@ def mse(model: nn.Module, split: tuple[dict, Tensor]) -> float:
         return float(((model(inputs) - target) ** 2).mean())
 
 
-def fit(frames: dict, entities: bool, seed: int, args) -> dict:
+def fit(frames: dict, encoder: str, seed: int, args) -> dict:
     torch.manual_seed(seed)
-    model = make_model(frames["features"], frames["n_cubes"], entities, args.dim)
+    model = make_model(frames["features"], frames["n_cubes"], ENCODERS[encoder], args.dim)
     optimiser = torch.optim.Adam(model.parameters(), lr=args.lr)
     inputs, target = frames["train"]
     curve = []
@@ -109,7 +120,7 @@ def fit(frames: dict, entities: bool, seed: int, args) -> dict:
         optimiser.step()
         if step % args.eval_every == 0 or step == args.steps:
             curve.append({"step": step, "train": mse(model, frames["train"]), "heldout": mse(model, frames["heldout"])})
-    return {"encoder": "entity state" if entities else "flat MLP", "seed": seed, "curve": curve, **curve[-1]}
+    return {"encoder": encoder, "seed": seed, "curve": curve, **curve[-1]}
 
 
 def linear_readout(frames: dict, encoder: nn.Module) -> dict:
@@ -164,6 +175,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--dim", type=int, default=128, help="dim_model (the MIKASA benchmark's width)")
     parser.add_argument("--seeds", default="1,2,3")
+    parser.add_argument("--encoders", default=",".join(ENCODERS), help=f"comma-separated, of {list(ENCODERS)}")
     parser.add_argument("--eval-every", type=int, default=1000)
     parser.add_argument("--heldout-every", type=int, default=5, help="every k-th episode is held out")
     parser.add_argument(
@@ -171,10 +183,13 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--out", type=Path, default=Path("outputs/state_encoder_probe"))
     args = parser.parse_args(argv)
+    unknown = sorted(set(args.encoders.split(",")) - set(ENCODERS))
+    if unknown:
+        parser.error(f"unknown --encoders {unknown}; choose from {list(ENCODERS)}")
     torch.set_num_threads(1)
     frames = load_frames(args.dataset, args.heldout_every)
     seeds = list(map(int, args.seeds.split(","))) if args.steps > 0 else []
-    runs = [fit(frames, entities, seed, args) for entities in (False, True) for seed in seeds]
+    runs = [fit(frames, encoder, seed, args) for encoder in args.encoders.split(",") for seed in seeds]
     readouts = []
     for path in args.policy_path:
         policy, _, _ = load_policy(path)

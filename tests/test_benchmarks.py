@@ -719,10 +719,12 @@ def test_state_encoder_probe_regresses_the_cued_cube_from_the_gripper_on_held_ou
     ) is None
     runs = json.loads((tmp_path / "out" / "probe.json").read_text())["runs"]
     assert [(run["encoder"], run["seed"]) for run in runs] == [
-        ("flat MLP", 1), ("flat MLP", 2), ("entity state", 1), ("entity state", 2)
+        (encoder, seed) for encoder in state_encoder_probe.ENCODERS for seed in (1, 2)
     ]
     assert all(len(run["curve"]) == 2 and run["heldout"] == run["curve"][-1]["heldout"] for run in runs)
-    assert "| entity state |" in (tmp_path / "out" / "probe.md").read_text()
+    assert "| entity state (slot in keys) |" in (tmp_path / "out" / "probe.md").read_text()
+    with pytest.raises(SystemExit):
+        state_encoder_probe.main(["--dataset", str(tmp_path / "data"), "--encoders", "entity state"])
     # The linear read-out of a trained encoder: exact from features that hold the cued cube and the gripper,
     # the mean's error from features that hold nothing.
     def holds_the_answer(inputs):  # each cube's normalised (x, y) gated by its cue flag, the cue, the gripper

@@ -37,6 +37,23 @@ def test_every_object_goes_through_the_same_record_encoder_and_its_slot_tells_it
     torch.testing.assert_close(encoder(robot, swapped), out)
 
 
+def test_the_slot_embedding_picks_which_record_is_read_and_only_the_records_are_read():
+    """Slot in the keys only: two objects with the same record read the same whatever their slots,
+    so the attended vector does not depend on how the attention weighs them; with the slot in
+    the values too (``slot_in_values``, as first built) it does."""
+    torch.manual_seed(0)
+    env = torch.randn(5, ENV_DIM)
+    env[:, :RECORD] = env[:, RECORD : 2 * RECORD] = env[:, 2 * RECORD : 3 * RECORD]  # three identical records
+    robot, attended = torch.randn(5, STATE_DIM), slice(16, 32)
+    for slot_in_values in (False, True):
+        encoder = EntityStateEncoder(STATE_DIM, ENV_DIM, OBJECTS, RECORD, dim=16, heads=2, slot_in_values=slot_in_values)
+        out = encoder(robot, env)[:, attended]
+        with torch.no_grad():
+            encoder.slot.mul_(3.0)  # other slots, other attention weights
+        changed = not torch.allclose(encoder(robot, env)[:, attended], out, atol=1e-4)
+        assert changed == slot_in_values, slot_in_values
+
+
 def test_the_rest_of_the_state_decides_which_object_is_read():
     torch.manual_seed(0)
     encoder = EntityStateEncoder(STATE_DIM, ENV_DIM, OBJECTS, RECORD, dim=16, heads=2)
@@ -62,6 +79,8 @@ def test_a_policy_with_entity_state_trains_its_record_encoder_instead_of_the_fla
     loss.backward()
     assert policy.model.encoder.entity_state.entity[0].weight.grad.abs().sum() > 0
     assert policy.model.encoder.entity_state.slot.grad.abs().sum() > 0
+    assert policy.model.encoder.entity_state.slot_in_values  # the default, as first built
+    assert not VpwemPolicy(entity_config(state_entity_slots="keys")).model.encoder.entity_state.slot_in_values
 
 
 def test_bad_entity_layouts_are_refused_with_the_fix():
@@ -69,6 +88,8 @@ def test_bad_entity_layouts_are_refused_with_the_fix():
         tiny_config(state_entities=3)
     with pytest.raises(ValueError, match="state_entity_heads"):
         entity_config(state_entity_heads=5)
+    with pytest.raises(ValueError, match=r"`state_entity_slots` must be one of \('keys', 'keys_values'\)"):
+        entity_config(state_entity_slots="values")
     with pytest.raises(ValueError, match=r"3 x 5 = 15 features, but `observation.environment_state` has 14"):
         VpwemPolicy(entity_config(state_entity_size=5))
     with pytest.raises(ValueError, match="state_entities=0"):

@@ -39,6 +39,7 @@ class ObservationEncoder(nn.Module):
                 config.state_entity_size,
                 dim,
                 config.state_entity_heads,
+                slot_in_values=config.state_entity_slots == "keys_values",
             )
             low_dim_features = self.entity_state.feature_dim
         elif self.low_dim_keys:

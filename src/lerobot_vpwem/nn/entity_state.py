@@ -7,6 +7,12 @@ entity holds for all. Measured on MIKASA RememberColor9 with the cue visible (do
 regressing "cued cube minus gripper" from one frame, it generalises to held-out layouts (0.006 of the target
 variance against the flat MLP's 0.28); as the state path of the diffusion policy (12,000 steps, one seed) it
 scored 0.18 against the flat MLP's 0.34, so it is off by default.
+
+Where the slot embedding goes: into the attention keys and values (``slot_in_values``, as first built and
+measured above), or into the keys only, so that what is read is the record alone. With the slot in the
+values, the attended vector is mostly the (unit-scale, random) slot embedding of whichever objects are read, so
+the loss's gradient on the attention weights, (value_i - mean value) . dL/d(attended), says little about which
+object's *record* the action needs; the trained attention settled on fixed slots whatever the cue.
 """
 
 from __future__ import annotations
@@ -22,8 +28,18 @@ class EntityStateEncoder(nn.Module):
     ``entity_size`` features each; the context (the robot state and any trailing environment features) queries
     them with multi-head cross-attention. Output: [context embedding, attended entities], (N, 2 * dim)."""
 
-    def __init__(self, robot_dim: int, env_dim: int, n_entities: int, entity_size: int, dim: int, heads: int):
+    def __init__(
+        self,
+        robot_dim: int,
+        env_dim: int,
+        n_entities: int,
+        entity_size: int,
+        dim: int,
+        heads: int,
+        slot_in_values: bool = True,
+    ):
         super().__init__()
+        self.slot_in_values = slot_in_values
         self.entities_dim = n_entities * entity_size
         if self.entities_dim > env_dim:
             raise ValueError(
@@ -42,10 +58,12 @@ class EntityStateEncoder(nn.Module):
     def forward(self, robot_state: Tensor | None, env_state: Tensor) -> Tensor:
         """robot_state (N, robot_dim) or None, env_state (N, env_dim). Returns (N, 2 * dim)."""
         records = env_state[:, : self.entities_dim].unflatten(1, (self.n_entities, self.entity_size))  # (N, E, k)
-        tokens = self.entity(records) + self.slot  # (N, E, dim)
+        content = self.entity(records)  # (N, E, dim)
+        keys = content + self.slot
+        values = keys if self.slot_in_values else content
         context_inputs = [x for x in (robot_state, env_state[:, self.entities_dim :]) if x is not None]
         query = self.query.expand(len(env_state), -1)  # (N, dim)
         if self.context is not None:
             query = query + self.context(torch.cat(context_inputs, dim=-1))
-        attended, _ = self.attend(query[:, None], tokens, tokens, need_weights=False)  # (N, 1, dim)
+        attended, _ = self.attend(query[:, None], keys, values, need_weights=False)  # (N, 1, dim)
         return torch.cat([query, attended[:, 0]], dim=-1)

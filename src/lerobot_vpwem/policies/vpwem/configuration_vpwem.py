@@ -24,6 +24,7 @@ MEMORY_NORMS = ("none", "batch")
 GATE_FIRST_WRITES = ("blend", "full")
 MEMORY_FUSIONS = ("none", "mlp")
 NOISE_SCHEDULERS = ("DDPM", "DDIM")
+ENTITY_SLOT_MODES = ("keys", "keys_values")
 # History that stock `lerobot-train` fetches per end-to-end sample when `max_history_frames` is None: it builds
 # the dataset's delta windows before the policy sees the dataset, so it cannot know the longest episode.
 DELTA_WINDOW_HISTORY = 128
@@ -120,6 +121,10 @@ class MemoryPolicyConfig(PreTrainedConfig):
     state_entities: int = 0
     state_entity_size: int = 0
     state_entity_heads: int = 4
+    # Where the slot embedding goes: the attention keys and values ("keys_values", as first built and measured at
+    # 0.18 above; the attention settled on fixed slots), or the keys only ("keys": the values are the records'
+    # encodings, so the loss's gradient on which object to read comes from the records, not the slots).
+    state_entity_slots: str = "keys_values"
 
     # --- Contextual memory compressor -------------------------------------------------------------
     use_episodic_memory: bool = True  # False: the plain transformer DP with the same denoiser
@@ -282,6 +287,7 @@ class MemoryPolicyConfig(PreTrainedConfig):
         )
         if self.state_entities:
             _require_divides("state_entity_heads", self.state_entity_heads, self.dim_model)
+        _choice("state_entity_slots", self.state_entity_slots, ENTITY_SLOT_MODES)
         _require(self.condition_layers >= 0, f"`condition_layers` must be >= 0, got {self.condition_layers}.")
         if self.condition_layers > 0:
             _require_divides("condition_heads", self.condition_heads, self.dim_model)

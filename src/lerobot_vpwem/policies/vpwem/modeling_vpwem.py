@@ -685,7 +685,8 @@ def memory_card_section(config: VpwemConfig) -> str:
         ("encoder trained through the memory", "yes" if c.trains_encoder_through_memory else "no"),
         ("memory fusion into the working memory (`memory_fusion`)", c.memory_fusion),
         ("environment state read as objects (`state_entities` x `state_entity_size`)",
-         f"{c.state_entities} x {c.state_entity_size}" if c.state_entities else "no"),
+         f"{c.state_entities} x {c.state_entity_size}, slot embedding in the attention's "
+         f"{'keys and values' if c.state_entity_slots == 'keys_values' else 'keys'}" if c.state_entities else "no"),
         ("backpropagation through the last K memory pushes (`compressor_bptt_pushes`)", c.compressor_bptt_pushes or "off"),
         ("auxiliary losses", _auxiliary_losses(c)),
         ("training history", history),
