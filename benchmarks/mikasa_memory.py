@@ -146,6 +146,14 @@ MEMORY_OFF_ENTITIES = Variant(
     (*MEMORY_OFF.flags, "--policy.state_entity_slots=keys"),
     entity_state=True,
 )
+# Neither learned to follow the cue in the policy, while the same encoder does under the same diffusion loss with
+# an MLP denoiser: the transformer reads the frames by cross-attention only, next to the diffusion-step token.
+# Add each action token's frame to its input too (`frame_conditioned_actions`).
+MEMORY_OFF_ENTITIES_FRAME_ACTIONS = Variant(
+    f"{MEMORY_OFF_ENTITIES.name} + frame-conditioned actions",
+    (*MEMORY_OFF_ENTITIES.flags, "--policy.frame_conditioned_actions=true"),
+    entity_state=True,
+)
 # The cue says which of the cubes that the working memory shows is the target: let the memory rewrite the
 # working-memory tokens before the denoiser reads them (Chi's condition encoder), as the state MLP does with
 # the cue in the upper bound.
@@ -205,7 +213,11 @@ VARIANTS = {
         *MEMORY_FIXES,
         *([INPUT_CACHE] if name in DELAY_TASKS else []),
         MEMORY_OFF,
-        *([MEMORY_OFF_ENTITIES_SLOT_VALUES, MEMORY_OFF_ENTITIES] if task.state_entities else []),
+        *(
+            [MEMORY_OFF_ENTITIES_SLOT_VALUES, MEMORY_OFF_ENTITIES, MEMORY_OFF_ENTITIES_FRAME_ACTIONS]
+            if task.state_entities
+            else []
+        ),
     ]
     for name, task in TASKS.items()
 }

@@ -42,7 +42,8 @@ from lerobot_vpwem.nn.encoder import ObservationEncoder
 from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig
 
 def load_frames(root: Path, heldout_every: int) -> dict:
-    """Normalised inputs and standardised targets of every frame with all cubes visible, split by episode."""
+    """Normalised inputs (the demo's action among them) and standardised targets of every frame with all cubes
+    visible, split by episode, and each frame's cued colour (``cued``)."""
     dataset = LeRobotDataset(root.name, root=root)
     names = {key: dataset.meta.features[key]["names"] for key in (OBS_STATE, OBS_ENV_STATE)}
     n_cubes = len(cued_colour_column(names[OBS_ENV_STATE]))
@@ -50,7 +51,7 @@ def load_frames(root: Path, heldout_every: int) -> dict:
     if len(cue_columns) != n_cubes:
         raise SystemExit(f"{root} has no cue one-hot (cue_0..cue_{n_cubes - 1}): pass a `*_cue_visible` dataset.")
     table = dataset.hf_dataset.with_format("torch")[:]  # every frame, column -> tensor
-    raw = {key: table[key].float() for key in (OBS_STATE, OBS_ENV_STATE)}  # (F, d)
+    raw = {key: table[key].float() for key in (OBS_STATE, OBS_ENV_STATE, ACTION)}  # (F, d)
     env = raw[OBS_ENV_STATE]
     cubes = env[:, : n_cubes * len(CUBE_FEATURES)].unflatten(1, (n_cubes, len(CUBE_FEATURES)))  # (F, n, 4)
     cued = env[:, cue_columns].argmax(1)  # (F,)
@@ -68,6 +69,7 @@ def load_frames(root: Path, heldout_every: int) -> dict:
     return {
         "features": {key: value.shape[1] for key, value in raw.items()},
         "n_cubes": n_cubes,
+        "cued": {name: cued[mask] for name, mask in split.items()},
         **{
             name: ({key: value[mask] for key, value in inputs.items()}, (target[mask] - mean) / std)
             for name, mask in split.items()

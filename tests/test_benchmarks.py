@@ -749,6 +749,39 @@ def test_state_encoder_probe_regresses_the_cued_cube_from_the_gripper_on_held_ou
         state_encoder_probe.load_frames(tmp_path / "hidden_cue", heldout_every=3)
 
 
+def test_cue_attention_probe_scores_the_head_that_reads_the_cued_cube(tmp_path):
+    import types
+
+    import cue_attention_probe
+    import state_encoder_probe
+
+    cued = torch.tensor([0, 2, 1, 2])
+    weights = torch.full((4, 2, 3), 1 / 3)  # head 0 uniform
+    weights[:, 1] = torch.nn.functional.one_hot(cued, 3).float()  # head 1 reads the cued cube
+    weights[0, 1] = torch.tensor([0.2, 0.7, 0.1])  # except once, where it mostly reads cube 1
+    encoder = types.SimpleNamespace(entity_state=types.SimpleNamespace(attention_weights=lambda robot, env: weights))
+    inputs = {"observation.state": torch.zeros(4, 1), "observation.environment_state": torch.zeros(4, 1)}
+    score = cue_attention_probe.attention_on_cued(encoder, inputs, cued)
+    assert score["head"] == 1 and score["weight"] == pytest.approx((0.2 + 3) / 4) and score["argmax"] == 0.75
+
+    _mikasa_shaped_dataset(tmp_path / "data", cue_visible=True)
+    frames = state_encoder_probe.load_frames(tmp_path / "data", heldout_every=3)  # episodes 0 and 3 held out
+    assert frames["cued"]["train"].tolist() == [1] * 9 + [2] * 9 + [1] * 9 + [2] * 9  # episodes 1, 2, 4, 5
+    assert frames["train"][0]["action"].shape == (36, 2)
+    assert cue_attention_probe.main(
+        ["--dataset", str(tmp_path / "data"), "--steps", "4", "--eval-every", "2", "--seeds", "1,2", "--dim", "16",
+         "--denoiser-layers", "1", "--heldout-every", "3", "--out", str(tmp_path / "out")]
+    ) is None
+    runs = json.loads((tmp_path / "out" / "probe.json").read_text())["runs"]
+    assert [(run["objective"], run["seed"]) for run in runs] == [
+        (objective, seed) for objective in cue_attention_probe.OBJECTIVES for seed in (1, 2)
+    ]
+    assert all(len(run["curve"]) == 2 and 0 <= run["weight"] <= 1 and 0 <= run["argmax"] <= 1 for run in runs)
+    assert "| diffusion (transformer denoiser + frame-conditioned actions) | 2 |" in (tmp_path / "out" / "probe.md").read_text()
+    with pytest.raises(SystemExit):
+        cue_attention_probe.main(["--dataset", str(tmp_path / "data"), "--objectives", "diffusion"])
+
+
 @pytest.mark.slow
 def test_seed_sweep_trains_a_two_stage_run_in_memory_and_probes_it(tmp_path):
     summary = _benchmark(

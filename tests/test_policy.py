@@ -7,7 +7,7 @@ import pytest
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
-from lerobot_vpwem.nn.denoiser import condition_mixing_mask, condition_visibility_mask
+from lerobot_vpwem.nn.denoiser import action_frame_index, condition_mixing_mask, condition_visibility_mask
 from lerobot_vpwem.nn.ema import ExponentialMovingAverage
 from lerobot_vpwem.policies.mail_vpwem.configuration_mail_vpwem import MailVpwemConfig
 from lerobot_vpwem.policies.mail_vpwem.modeling_mail_vpwem import MailVpwemPolicy
@@ -68,6 +68,39 @@ def test_memory_can_rewrite_working_tokens_but_never_shows_a_newer_frame(policy_
     torch.testing.assert_close(
         plain.encode_condition(working, episodic + 1.0)[:, 2:], plain.encode_condition(working, episodic)[:, 2:]
     )
+
+
+def test_each_action_token_is_aligned_with_the_newest_frame_it_may_see():
+    # a_{t-1} with o_{t-1}; a_t and every future action with o_t
+    assert action_frame_index(n_action_tokens=4, n_obs_tokens=2).tolist() == [0, 1, 1, 1]
+    assert action_frame_index(n_action_tokens=3, n_obs_tokens=1).tolist() == [0, 0, 0]
+    visible = ~condition_visibility_mask(n_action_tokens=4, n_memory_tokens=0, n_obs_tokens=2)[:, 1:]  # (T_a, L)
+    assert visible.long().cumsum(1).argmax(1).tolist() == action_frame_index(4, 2).tolist()
+
+
+@pytest.mark.parametrize("policy_cls", [VpwemPolicy, MailVpwemPolicy])
+def test_frame_conditioned_actions_add_each_action_tokens_frame_to_its_input(policy_cls):
+    """With the flag the frames reach the actions besides attention; the transformer's past action a_{t-1}
+    still never depends on the newer frame o_t. Without it the denoiser has no such weights (old checkpoints)."""
+    torch.manual_seed(0)
+    denoiser = tiny_policy(policy_cls=policy_cls, frame_conditioned_actions=True).eval().model.denoiser
+    plain = tiny_policy(policy_cls=policy_cls).eval().model.denoiser
+    assert plain.frame_to_actions is None and not any("frame_to_actions" in k for k in plain.state_dict())
+    working, episodic = torch.randn(3, 2, 32), torch.randn(3, 2, 32)
+    actions, steps = torch.randn(3, denoiser.action_frames.numel(), ACTION_DIM), torch.tensor([1, 5, 9])
+    base = denoiser(actions, steps, denoiser.encode_condition(working, episodic))
+    newer = working.clone()
+    newer[:, 1] += 1.0  # change o_t only
+    changed = denoiser(actions, steps, denoiser.encode_condition(newer, episodic))
+    assert not torch.allclose(changed[:, 1:], base[:, 1:])
+    if policy_cls is VpwemPolicy:  # Mamba reads every frame before the first action by design
+        torch.testing.assert_close(changed[:, :1], base[:, :1])
+    with torch.no_grad():
+        denoiser.frame_to_actions.weight.zero_()
+        denoiser.frame_to_actions.bias.zero_()
+    condition = denoiser.encode_condition(working, episodic)
+    torch.testing.assert_close(denoiser.action_inputs(actions @ torch.ones(ACTION_DIM, 32), condition),
+                               actions @ torch.ones(ACTION_DIM, 32))
 
 
 @pytest.mark.parametrize("images", [False, True])

@@ -2,7 +2,8 @@
 
 Condition tokens are ``[diffusion step, episodic memory x M, working memory x L]`` (M = 0 without episodic
 memory); with ``memory_fusion="mlp"`` every working-memory token first gets a residual MLP of itself and the
-whole memory. Action tokens a_{t-L+1} .. a_{t+H-1} attend causally to each other and, through cross-attention,
+whole memory. With ``frame_conditioned_actions`` every action token's input also gets a linear projection of
+its own frame's condition token (:func:`action_frame_index`), besides reading the condition tokens by attention. Action tokens a_{t-L+1} .. a_{t+H-1} attend causally to each other and, through cross-attention,
 to the step and memory tokens always and to working-memory frame j only if it is not newer than the action.
 The condition-token interface (``MemoryConditionedDenoiser``) is shared with ``mamba_denoiser``.
 """
@@ -24,6 +25,13 @@ def condition_visibility_mask(n_action_tokens: int, n_memory_tokens: int, n_obs_
     obs_hidden = obs_time > action_time  # (T_a, L)
     always_visible = torch.zeros(n_action_tokens, 1 + n_memory_tokens, dtype=torch.bool)
     return torch.cat([always_visible, obs_hidden], dim=1)
+
+
+def action_frame_index(n_action_tokens: int, n_obs_tokens: int) -> Tensor:
+    """(T_a,) the working-memory frame each action token is aligned with: action token i and frame j sit at time
+    offsets i - (L - 1) and j - (L - 1), so past actions get the frame of their step and every future action
+    the newest frame. ``condition_visibility_mask`` lets each action token see exactly frames <= this one."""
+    return torch.arange(n_action_tokens).clamp(max=n_obs_tokens - 1)
 
 
 def condition_mixing_mask(n_memory_tokens: int, n_obs_tokens: int) -> Tensor:
@@ -52,8 +60,18 @@ class MemoryConditionedDenoiser(nn.Module):
         heads: int,
         dropout: float,
         memory_fusion: str = "none",
+        frame_conditioned_actions: bool = False,
+        n_action_tokens: int = 0,
     ) -> None:
         self.memory_in = nn.Linear(dim, dim) if n_memory_tokens > 0 else None
+        self.n_condition_memory_tokens = n_memory_tokens
+        # In the cross-attention the frames compete with the diffusion-step token (and each other) for every
+        # action token's attention, and the encoder learns only through that softmax: on MIKASA RememberColor9
+        # with the cue visible, the state encoder's attention never learned to pick the cued cube that way, and
+        # did within 2000 steps when the frame was also added to the action tokens (docs/results/state_encoder_probe.md).
+        self.frame_to_actions = nn.Linear(dim, dim) if frame_conditioned_actions else None
+        if frame_conditioned_actions:
+            self.register_buffer("action_frames", action_frame_index(n_action_tokens, n_obs_tokens), persistent=False)
         self.obs_in = nn.Linear(dim, dim)
         self.memory_fusion = None
         if memory_fusion == "mlp":
@@ -70,6 +88,14 @@ class MemoryConditionedDenoiser(nn.Module):
             )
             self.condition_encoder = nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
             self.register_buffer("mixing_mask", condition_mixing_mask(n_memory_tokens, n_obs_tokens), persistent=False)
+
+    def action_inputs(self, actions: Tensor, condition: Tensor) -> Tensor:
+        """The action tokens' input embeddings (B, T_a, D), plus, with ``frame_conditioned_actions``, the
+        projection of each token's own frame's condition token (condition (B, M + L, D))."""
+        if self.frame_to_actions is None:
+            return actions
+        frames = condition[:, self.n_condition_memory_tokens :].index_select(1, self.action_frames)  # (B, T_a, D)
+        return actions + self.frame_to_actions(frames)
 
     def encode_condition(self, working: Tensor, episodic: Tensor | None) -> Tensor:
         """Step-independent condition tokens, computed once per decision.
@@ -105,6 +131,7 @@ class CausalTransformerDenoiser(MemoryConditionedDenoiser):
         condition_layers: int = 0,
         condition_heads: int = 4,
         memory_fusion: str = "none",
+        frame_conditioned_actions: bool = False,
     ):
         super().__init__()
         self.n_memory_tokens = n_memory_tokens
@@ -112,7 +139,8 @@ class CausalTransformerDenoiser(MemoryConditionedDenoiser):
         self.action_pos = nn.Parameter(torch.zeros(1, n_action_tokens, dim))
         self.step_embedding = DiffusionSinusoidalPosEmb(dim)
         self._build_condition_inputs(
-            dim, n_memory_tokens, n_obs_tokens, condition_layers, condition_heads, attn_dropout, memory_fusion
+            dim, n_memory_tokens, n_obs_tokens, condition_layers, condition_heads, attn_dropout, memory_fusion,
+            frame_conditioned_actions, n_action_tokens,
         )
         self.cond_pos = nn.Parameter(torch.zeros(1, 1 + n_memory_tokens + n_obs_tokens, dim))
         self.cond_mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim))
@@ -138,7 +166,7 @@ class CausalTransformerDenoiser(MemoryConditionedDenoiser):
         step_token = self.step_embedding(steps.float()).unsqueeze(1).to(condition.dtype)  # (B, 1, D)
         cond = torch.cat([step_token, condition], dim=1) + self.cond_pos
         cond = self.cond_mlp(self.embed_dropout(cond))
-        x = self.embed_dropout(self.action_in(noisy_actions) + self.action_pos)
+        x = self.embed_dropout(self.action_inputs(self.action_in(noisy_actions), condition) + self.action_pos)
         x = self.decoder(x, cond, tgt_mask=self.causal_mask, memory_mask=self.cond_mask)
         return self.action_out(self.out_norm(x))
 

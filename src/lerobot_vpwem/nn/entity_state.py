@@ -57,6 +57,15 @@ class EntityStateEncoder(nn.Module):
 
     def forward(self, robot_state: Tensor | None, env_state: Tensor) -> Tensor:
         """robot_state (N, robot_dim) or None, env_state (N, env_dim). Returns (N, 2 * dim)."""
+        query, attended, _ = self._read(robot_state, env_state, need_weights=False)
+        return torch.cat([query, attended], dim=-1)
+
+    def attention_weights(self, robot_state: Tensor | None, env_state: Tensor) -> Tensor:
+        """How much each head reads each entity: (N, heads, E), rows sum to 1 (what the read-outs are judged by)."""
+        return self._read(robot_state, env_state, need_weights=True)[2]
+
+    def _read(self, robot_state: Tensor | None, env_state: Tensor, need_weights: bool) -> tuple:
+        """(query (N, dim), attended (N, dim), per-head weights (N, heads, E) or None)."""
         records = env_state[:, : self.entities_dim].unflatten(1, (self.n_entities, self.entity_size))  # (N, E, k)
         content = self.entity(records)  # (N, E, dim)
         keys = content + self.slot
@@ -65,5 +74,7 @@ class EntityStateEncoder(nn.Module):
         query = self.query.expand(len(env_state), -1)  # (N, dim)
         if self.context is not None:
             query = query + self.context(torch.cat(context_inputs, dim=-1))
-        attended, _ = self.attend(query[:, None], keys, values, need_weights=False)  # (N, 1, dim)
-        return torch.cat([query, attended[:, 0]], dim=-1)
+        attended, weights = self.attend(
+            query[:, None], keys, values, need_weights=need_weights, average_attn_weights=False
+        )  # (N, 1, dim), (N, heads, 1, E)
+        return query, attended[:, 0], None if weights is None else weights[:, :, 0]

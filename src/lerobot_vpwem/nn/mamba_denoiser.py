@@ -45,6 +45,7 @@ class MambaDenoiser(MemoryConditionedDenoiser):
         condition_layers: int = 0,
         condition_heads: int = 4,
         memory_fusion: str = "none",
+        frame_conditioned_actions: bool = False,
     ):
         super().__init__()
         self.n_action_tokens = n_action_tokens
@@ -55,7 +56,8 @@ class MambaDenoiser(MemoryConditionedDenoiser):
             DiffusionSinusoidalPosEmb(dim), nn.Linear(dim, 2 * dim), nn.Mish(), nn.Linear(2 * dim, dim)
         )
         self._build_condition_inputs(
-            dim, n_memory_tokens, n_obs_tokens, condition_layers, condition_heads, dropout, memory_fusion
+            dim, n_memory_tokens, n_obs_tokens, condition_layers, condition_heads, dropout, memory_fusion,
+            frame_conditioned_actions, n_action_tokens,
         )
         self.pos = nn.Parameter(torch.zeros(1, 1 + n_memory_tokens + n_obs_tokens + n_action_tokens, dim))
         self.embed_dropout = nn.Dropout(dropout)
@@ -75,7 +77,8 @@ class MambaDenoiser(MemoryConditionedDenoiser):
                 "build the policy for CPU with `mamba_backend='auto'` or 'mambapy' (the weights load unchanged)."
             )
         step_token = self.step_embedding(steps.float()).unsqueeze(1).to(condition.dtype)  # (B, 1, D)
-        x = torch.cat([step_token, condition, self.action_in(noisy_actions)], dim=1) + self.pos  # (B, 1+M+L+T_a, D)
+        actions = self.action_inputs(self.action_in(noisy_actions), condition)  # (B, T_a, D)
+        x = torch.cat([step_token, condition, actions], dim=1) + self.pos  # (B, 1+M+L+T_a, D)
         x = self.embed_dropout(x)
         for block in self.blocks:
             x = block(x)

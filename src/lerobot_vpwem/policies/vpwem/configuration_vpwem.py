@@ -211,6 +211,11 @@ class MemoryPolicyConfig(PreTrainedConfig):
     # away, as it is when the cue is part of the observation, instead of a composition across attention layers.
     # None: the policy type's `memory_recipe`.
     memory_fusion: str | None = None
+    # Also add a linear projection of each action token's own frame's condition token (the working-memory frame
+    # at its time step, the newest one for future actions; after `memory_fusion` / `condition_layers`) to that
+    # action token's input. False = the paper: the denoiser reads the condition by attention only, where the
+    # frames compete with the diffusion-step token and the encoder learns through that softmax alone. Any denoiser.
+    frame_conditioned_actions: bool = False
 
     # --- Past-token prediction (DP-PTP, Torne et al.) ----------------------------------------------
     # Every predicted sequence starts with the L-1 past actions a_{t-L+1}..a_{t-1}, and they are in the loss

@@ -111,6 +111,7 @@ class VpwemModel(nn.Module):
             condition_layers=config.condition_layers,
             condition_heads=config.condition_heads,
             memory_fusion=config.memory_fusion,
+            frame_conditioned_actions=config.frame_conditioned_actions,
         )
 
     def train(self, mode: bool = True) -> VpwemModel:
@@ -684,6 +685,8 @@ def memory_card_section(config: VpwemConfig) -> str:
         ("memory normalisation (`memory_norm`)", c.memory_norm if c.use_episodic_memory else "-"),
         ("encoder trained through the memory", "yes" if c.trains_encoder_through_memory else "no"),
         ("memory fusion into the working memory (`memory_fusion`)", c.memory_fusion),
+        ("each action token also gets its frame's condition token (`frame_conditioned_actions`)",
+         "yes" if c.frame_conditioned_actions else "no"),
         ("environment state read as objects (`state_entities` x `state_entity_size`)",
          f"{c.state_entities} x {c.state_entity_size}, slot embedding in the attention's "
          f"{'keys and values' if c.state_entity_slots == 'keys_values' else 'keys'}" if c.state_entities else "no"),

@@ -1,0 +1,167 @@
+"""Which training signal teaches the entity state encoder to read the cued cube? Offline, no simulator.
+
+On MIKASA RememberColor9 with the cue visible, the policy's entity state encoder (``--policy.state_entities``)
+never learned to attend to the cued cube (its attention settled on fixed slots), though the same encoder picks it
+within 2000 steps when it regresses the cube's direction (``state_encoder_probe.py``). This probe trains the same
+encoder on the demos' own actions, from single frames of a ``*_cue_visible`` dataset (the frames after the cubes
+reappear; one episode in ``--heldout-every`` held out), under each ``OBJECTIVES`` entry:
+
+- ``regression``: one linear layer regresses the (normalised) action;
+- ``diffusion (MLP denoiser)``: the benchmark's diffusion loss (DDPM, 50 steps, squared-cosine schedule, predicting
+  the clean action) through an MLP of [frame embedding, noisy action, step embedding];
+- ``diffusion (transformer denoiser)``: the same loss through the policy's own ``CausalTransformerDenoiser`` (one
+  frame token, one action token), which reads the frame by cross-attention only, beside the step token;
+- ``diffusion (transformer denoiser + frame-conditioned actions)``: the same with ``frame_conditioned_actions``
+  (the frame's condition token also added to the action token's input).
+
+It reports, on the held-out frames, the attention of the encoder's best head (the one that reads the cued cube
+most) on the cued cube: its mean weight and how often it is the head's argmax (uniform: 1 / cubes).
+
+    python benchmarks/cue_attention_probe.py --dataset outputs/bench_mikasa/data/rc9_cue_visible_500
+
+Prints a table and writes ``--out``/probe.json and probe.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+from diffusers import DDPMScheduler
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionSinusoidalPosEmb
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+from lerobot_cli import command_line
+from state_encoder_probe import load_frames, make_model
+from torch import Tensor, nn
+
+from lerobot_vpwem.nn.denoiser import CausalTransformerDenoiser
+
+OBJECTIVES = (
+    "regression",
+    "diffusion (MLP denoiser)",
+    "diffusion (transformer denoiser)",
+    "diffusion (transformer denoiser + frame-conditioned actions)",
+)
+DIFFUSION_STEPS = 50  # the MIKASA benchmark's num_train_timesteps (VpwemConfig's default)
+
+
+class ActionHead(nn.Module):
+    """What turns a frame embedding (N, D) into the objective's loss against the clean action (N, A)."""
+
+    def __init__(self, objective: str, dim: int, action_dim: int, layers: int):
+        super().__init__()
+        self.objective = objective
+        if objective == "regression":
+            self.head = nn.Linear(dim, action_dim)
+            return
+        self.alphas_cumprod = DDPMScheduler(
+            num_train_timesteps=DIFFUSION_STEPS, beta_schedule="squaredcos_cap_v2"
+        ).alphas_cumprod.float()
+        if objective == "diffusion (MLP denoiser)":
+            self.step_embedding = DiffusionSinusoidalPosEmb(dim)
+            self.head = nn.Sequential(
+                nn.Linear(2 * dim + action_dim, 2 * dim), nn.Mish(), nn.Linear(2 * dim, 2 * dim), nn.Mish(),
+                nn.Linear(2 * dim, action_dim),
+            )
+        else:
+            self.head = CausalTransformerDenoiser(
+                action_dim, n_action_tokens=1, n_obs_tokens=1, n_memory_tokens=0, dim=dim, n_layers=layers,
+                heads=4, dropout=0.0, attn_dropout=0.0,
+                frame_conditioned_actions=objective.endswith("+ frame-conditioned actions)"),
+            )
+
+    def loss(self, frames: Tensor, actions: Tensor) -> Tensor:
+        """frames (N, D) embeddings, actions (N, A) normalised. Returns the mean squared error."""
+        if self.objective == "regression":
+            return ((self.head(frames) - actions) ** 2).mean()
+        steps = torch.randint(0, DIFFUSION_STEPS, (len(actions),))
+        keep = self.alphas_cumprod[steps][:, None]  # (N, 1)
+        noisy = keep.sqrt() * actions + (1 - keep).sqrt() * torch.randn_like(actions)
+        if isinstance(self.head, CausalTransformerDenoiser):
+            condition = self.head.encode_condition(frames[:, None], None)  # (N, 1, D)
+            predicted = self.head(noisy[:, None], steps, condition)[:, 0]
+        else:
+            predicted = self.head(torch.cat([frames, noisy, self.step_embedding(steps.float())], dim=-1))
+        return ((predicted - actions) ** 2).mean()
+
+
+def attention_on_cued(encoder: nn.Module, inputs: dict, cued: Tensor) -> dict:
+    """The best head's mean weight on the cued cube and how often the cued cube is its argmax."""
+    with torch.no_grad():
+        weights = encoder.entity_state.attention_weights(inputs[OBS_STATE], inputs[OBS_ENV_STATE])  # (F, H, E)
+    on_cued = weights[torch.arange(len(cued)), :, cued]  # (F, H)
+    argmax = (weights.argmax(-1) == cued[:, None]).float()  # (F, H)
+    best = int(on_cued.mean(0).argmax())
+    return {"head": best, "weight": float(on_cued[:, best].mean()), "argmax": float(argmax[:, best].mean())}
+
+
+def fit(frames: dict, objective: str, seed: int, args) -> dict:
+    torch.manual_seed(seed)
+    encoder = make_model(frames["features"], frames["n_cubes"], "keys", args.dim)[0]
+    head = ActionHead(objective, args.dim, frames["features"][ACTION], args.denoiser_layers)
+    optimiser = torch.optim.Adam([*encoder.parameters(), *head.parameters()], lr=args.lr)
+    inputs, _ = frames["train"]
+    curve = []
+    for step in range(1, args.steps + 1):
+        rows = torch.randint(len(inputs[ACTION]), (args.batch_size,))
+        batch = {key: value[rows] for key, value in inputs.items()}
+        loss = head.loss(encoder(batch), batch[ACTION])
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        if step % args.eval_every == 0 or step == args.steps:
+            heldout = attention_on_cued(encoder, frames["heldout"][0], frames["cued"]["heldout"])
+            curve.append({"step": step, "loss": float(loss.detach()), **heldout})
+    return {"objective": objective, "seed": seed, "curve": curve, **curve[-1]}
+
+
+def markdown(runs: list[dict], frames: dict, args, command: str) -> str:
+    lines = [
+        f"`{command}`: {len(frames['cued']['train'])} training / {len(frames['cued']['heldout'])} held-out frames "
+        f"({frames['n_cubes']} cubes: uniform attention {1 / frames['n_cubes']:.3f}), {args.steps} steps x batch "
+        f"{args.batch_size}, width {args.dim}. The entity encoder's best head on the held-out frames:",
+        "",
+        "| objective | seed | weight on the cued cube | cued cube is its argmax | at steps "
+        f"{', '.join(str(point['step']) for point in runs[0]['curve'])} (weight) |",
+        "|---|---|---|---|---|",
+    ]
+    for run in runs:
+        trend = ", ".join(f"{point['weight']:.2f}" for point in run["curve"])
+        lines.append(f"| {run['objective']} | {run['seed']} | {run['weight']:.3f} | {run['argmax']:.3f} | {trend} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dataset", type=Path, required=True, help="a MIKASA `*_cue_visible` dataset folder")
+    parser.add_argument("--objectives", default=",".join(OBJECTIVES), help=f"comma-separated, of {list(OBJECTIVES)}")
+    parser.add_argument("--steps", type=int, default=3000)
+    parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--dim", type=int, default=128, help="dim_model (the MIKASA benchmark's width)")
+    parser.add_argument("--denoiser-layers", type=int, default=4, help="the MIKASA benchmark's denoiser depth")
+    parser.add_argument("--seeds", default="1")
+    parser.add_argument("--eval-every", type=int, default=500)
+    parser.add_argument("--heldout-every", type=int, default=5, help="every k-th episode is held out")
+    parser.add_argument("--out", type=Path, default=Path("outputs/cue_attention_probe"))
+    args = parser.parse_args(argv)
+    objectives = args.objectives.split(",")
+    unknown = sorted(set(objectives) - set(OBJECTIVES))
+    if unknown:
+        parser.error(f"unknown --objectives {unknown}; choose from {list(OBJECTIVES)}")
+    torch.set_num_threads(1)
+    frames = load_frames(args.dataset, args.heldout_every)
+    runs = [fit(frames, objective, int(seed), args) for objective in objectives for seed in args.seeds.split(",")]
+    command = command_line(["benchmarks/cue_attention_probe.py", *(sys.argv[1:] if argv is None else argv)])
+    table = markdown(runs, frames, args, command)
+    print(table)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "probe.json").write_text(json.dumps({"command": command, "runs": runs}, indent=1))
+    (args.out / "probe.md").write_text(table)
+
+
+if __name__ == "__main__":
+    main()
