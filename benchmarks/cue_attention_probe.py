@@ -17,7 +17,11 @@ reappear; one episode in ``--heldout-every`` held out), under each ``OBJECTIVES`
 It reports, on the held-out frames, the attention of the encoder's best head (the one that reads the cued cube
 most) on the cued cube: its mean weight and how often it is the head's argmax (uniform: 1 / cubes).
 
+``--policy-path`` (repeatable) scores a trained policy's entity encoder (EMA weights) the same way on the same
+held-out frames: what the benchmark's training taught it. The checkpoint must come from this dataset.
+
     python benchmarks/cue_attention_probe.py --dataset outputs/bench_mikasa/data/rc9_cue_visible_500
+    python benchmarks/cue_attention_probe.py --dataset ... --objectives "" --policy-path RUN/train/checkpoints/002000/pretrained_model
 
 Prints a table and writes ``--out``/probe.json and probe.md.
 """
@@ -33,6 +37,7 @@ import torch
 from diffusers import DDPMScheduler
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionSinusoidalPosEmb
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+from checkpoints import load_policy
 from lerobot_cli import command_line
 from state_encoder_probe import load_frames, make_model
 from torch import Tensor, nn
@@ -118,19 +123,26 @@ def fit(frames: dict, objective: str, seed: int, args) -> dict:
     return {"objective": objective, "seed": seed, "curve": curve, **curve[-1]}
 
 
-def markdown(runs: list[dict], frames: dict, args, command: str) -> str:
+def markdown(runs: list[dict], policies: list[dict], frames: dict, args, command: str) -> str:
+    fits = f", {args.steps} steps x batch {args.batch_size}, width {args.dim}" if runs else ""
     lines = [
         f"`{command}`: {len(frames['cued']['train'])} training / {len(frames['cued']['heldout'])} held-out frames "
-        f"({frames['n_cubes']} cubes: uniform attention {1 / frames['n_cubes']:.3f}), {args.steps} steps x batch "
-        f"{args.batch_size}, width {args.dim}. The entity encoder's best head on the held-out frames:",
-        "",
-        "| objective | seed | weight on the cued cube | cued cube is its argmax | at steps "
-        f"{', '.join(str(point['step']) for point in runs[0]['curve'])} (weight) |",
-        "|---|---|---|---|---|",
+        f"({frames['n_cubes']} cubes: uniform attention {1 / frames['n_cubes']:.3f}){fits}. The entity encoder's "
+        "best head on the held-out frames:",
     ]
-    for run in runs:
-        trend = ", ".join(f"{point['weight']:.2f}" for point in run["curve"])
-        lines.append(f"| {run['objective']} | {run['seed']} | {run['weight']:.3f} | {run['argmax']:.3f} | {trend} |")
+    if runs:
+        steps = ", ".join(str(point["step"]) for point in runs[0]["curve"])
+        lines += [
+            "",
+            f"| objective | seed | weight on the cued cube | cued cube is its argmax | weight at steps {steps} |",
+            "|---|---|---|---|---|",
+        ]
+        for run in runs:
+            trend = ", ".join(f"{point['weight']:.2f}" for point in run["curve"])
+            lines.append(f"| {run['objective']} | {run['seed']} | {run['weight']:.3f} | {run['argmax']:.3f} | {trend} |")
+    if policies:
+        lines += ["", "| trained policy | weight on the cued cube | cued cube is its argmax |", "|---|---|---|"]
+        lines += [f"| `{p['policy']}` | {p['weight']:.3f} | {p['argmax']:.3f} |" for p in policies]
     return "\n".join(lines) + "\n"
 
 
@@ -146,20 +158,30 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", default="1")
     parser.add_argument("--eval-every", type=int, default=500)
     parser.add_argument("--heldout-every", type=int, default=5, help="every k-th episode is held out")
+    parser.add_argument(
+        "--policy-path", type=Path, action="append", default=[], help="a pretrained_model folder trained on --dataset"
+    )
     parser.add_argument("--out", type=Path, default=Path("outputs/cue_attention_probe"))
     args = parser.parse_args(argv)
-    objectives = args.objectives.split(",")
+    objectives = [name for name in args.objectives.split(",") if name]
     unknown = sorted(set(objectives) - set(OBJECTIVES))
     if unknown:
         parser.error(f"unknown --objectives {unknown}; choose from {list(OBJECTIVES)}")
     torch.set_num_threads(1)
     frames = load_frames(args.dataset, args.heldout_every)
     runs = [fit(frames, objective, int(seed), args) for objective in objectives for seed in args.seeds.split(",")]
+    policies = []
+    for path in args.policy_path:
+        policy, _, _ = load_policy(path)
+        encoder = policy.inference_model.encoder
+        if encoder.entity_state is None:
+            raise SystemExit(f"{path} reads its state with the flat MLP: train it with `--policy.state_entities`.")
+        policies.append({"policy": str(path), **attention_on_cued(encoder, frames["heldout"][0], frames["cued"]["heldout"])})
     command = command_line(["benchmarks/cue_attention_probe.py", *(sys.argv[1:] if argv is None else argv)])
-    table = markdown(runs, frames, args, command)
+    table = markdown(runs, policies, frames, args, command)
     print(table)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "probe.json").write_text(json.dumps({"command": command, "runs": runs}, indent=1))
+    (args.out / "probe.json").write_text(json.dumps({"command": command, "runs": runs, "policies": policies}, indent=1))
     (args.out / "probe.md").write_text(table)
 
 
