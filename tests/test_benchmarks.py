@@ -780,6 +780,16 @@ def test_cue_attention_probe_scores_the_head_that_reads_the_cued_cube(tmp_path):
     assert "| diffusion (transformer denoiser + frame-conditioned actions) | 2 |" in (tmp_path / "out" / "probe.md").read_text()
     with pytest.raises(SystemExit):
         cue_attention_probe.main(["--dataset", str(tmp_path / "data"), "--objectives", "diffusion"])
+    # A trained policy's entity encoder, scored on the same held-out frames; a flat-MLP policy is refused.
+    _save_mikasa_shaped_policy(tmp_path / "entity", tmp_path / "data", state_entities=3, state_entity_size=4)
+    args = ["--dataset", str(tmp_path / "data"), "--objectives", "", "--heldout-every", "3", "--out", str(tmp_path / "p")]
+    assert cue_attention_probe.main([*args, "--policy-path", str(tmp_path / "entity")]) is None
+    probe = json.loads((tmp_path / "p" / "probe.json").read_text())
+    assert probe["runs"] == [] and [p["policy"] for p in probe["policies"]] == [str(tmp_path / "entity")]
+    assert 1 / 3 - 0.2 < probe["policies"][0]["weight"] <= 1
+    _save_mikasa_shaped_policy(tmp_path / "flat", tmp_path / "data")
+    with pytest.raises(SystemExit, match="state_entities"):
+        cue_attention_probe.main([*args, "--policy-path", str(tmp_path / "flat")])
 
 
 @pytest.mark.slow

@@ -66,9 +66,9 @@ class MemoryConditionedDenoiser(nn.Module):
         self.memory_in = nn.Linear(dim, dim) if n_memory_tokens > 0 else None
         self.n_condition_memory_tokens = n_memory_tokens
         # In the cross-attention the frames compete with the diffusion-step token (and each other) for every
-        # action token's attention, and the encoder learns only through that softmax: on MIKASA RememberColor9
-        # with the cue visible, the state encoder's attention never learned to pick the cued cube that way, and
-        # did within 2000 steps when the frame was also added to the action tokens (docs/results/state_encoder_probe.md).
+        # action token's attention, and the encoder learns only through that softmax: offline, on MIKASA
+        # RememberColor9 with the cue visible, the state encoder learned to read the cued cube through it on 2 of
+        # 3 seeds, with the frame also added to the action token on 3 of 3 (docs/results/state_encoder_probe.md).
         self.frame_to_actions = nn.Linear(dim, dim) if frame_conditioned_actions else None
         if frame_conditioned_actions:
             self.register_buffer("action_frames", action_frame_index(n_action_tokens, n_obs_tokens), persistent=False)
