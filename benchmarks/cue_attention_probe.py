@@ -28,8 +28,6 @@ Prints a table and writes ``--out``/probe.json and probe.md.
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -39,7 +37,7 @@ from lerobot.policies.diffusion.modeling_diffusion import DiffusionSinusoidalPos
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from checkpoints import load_policy
 from lerobot_cli import command_line
-from state_encoder_probe import load_frames, make_model
+from state_encoder_probe import load_frames, make_model, probe_parser, write_report
 from torch import Tensor, nn
 
 from lerobot_vpwem.nn.denoiser import CausalTransformerDenoiser
@@ -147,21 +145,9 @@ def markdown(runs: list[dict], policies: list[dict], frames: dict, args, command
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--dataset", type=Path, required=True, help="a MIKASA `*_cue_visible` dataset folder")
+    parser = probe_parser(__doc__, steps=3000, seeds="1", eval_every=500, out="outputs/cue_attention_probe")
     parser.add_argument("--objectives", default=",".join(OBJECTIVES), help=f"comma-separated, of {list(OBJECTIVES)}")
-    parser.add_argument("--steps", type=int, default=3000)
-    parser.add_argument("--batch-size", type=int, default=64)
-    parser.add_argument("--lr", type=float, default=1e-3)
-    parser.add_argument("--dim", type=int, default=128, help="dim_model (the MIKASA benchmark's width)")
     parser.add_argument("--denoiser-layers", type=int, default=4, help="the MIKASA benchmark's denoiser depth")
-    parser.add_argument("--seeds", default="1")
-    parser.add_argument("--eval-every", type=int, default=500)
-    parser.add_argument("--heldout-every", type=int, default=5, help="every k-th episode is held out")
-    parser.add_argument(
-        "--policy-path", type=Path, action="append", default=[], help="a pretrained_model folder trained on --dataset"
-    )
-    parser.add_argument("--out", type=Path, default=Path("outputs/cue_attention_probe"))
     args = parser.parse_args(argv)
     objectives = [name for name in args.objectives.split(",") if name]
     unknown = sorted(set(objectives) - set(OBJECTIVES))
@@ -179,10 +165,7 @@ def main(argv: list[str] | None = None) -> None:
         policies.append({"policy": str(path), **attention_on_cued(encoder, frames["heldout"][0], frames["cued"]["heldout"])})
     command = command_line(["benchmarks/cue_attention_probe.py", *(sys.argv[1:] if argv is None else argv)])
     table = markdown(runs, policies, frames, args, command)
-    print(table)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "probe.json").write_text(json.dumps({"command": command, "runs": runs, "policies": policies}, indent=1))
-    (args.out / "probe.md").write_text(table)
+    write_report(args.out, table, {"command": command, "runs": runs, "policies": policies})
 
 
 if __name__ == "__main__":

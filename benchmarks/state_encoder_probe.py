@@ -169,21 +169,27 @@ def readout_markdown(readouts: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def probe_parser(description: str, steps: int, seeds: str, eval_every: int, out: str) -> argparse.ArgumentParser:
+    """The arguments the offline probes of a ``*_cue_visible`` dataset share, with this probe's defaults."""
+    parser = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataset", type=Path, required=True, help="a MIKASA `*_cue_visible` dataset folder")
-    parser.add_argument("--steps", type=int, default=4000)
+    parser.add_argument("--steps", type=int, default=steps)
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--dim", type=int, default=128, help="dim_model (the MIKASA benchmark's width)")
-    parser.add_argument("--seeds", default="1,2,3")
-    parser.add_argument("--encoders", default=",".join(ENCODERS), help=f"comma-separated, of {list(ENCODERS)}")
-    parser.add_argument("--eval-every", type=int, default=1000)
+    parser.add_argument("--seeds", default=seeds)
+    parser.add_argument("--eval-every", type=int, default=eval_every)
     parser.add_argument("--heldout-every", type=int, default=5, help="every k-th episode is held out")
     parser.add_argument(
         "--policy-path", type=Path, action="append", default=[], help="a pretrained_model folder trained on --dataset"
     )
-    parser.add_argument("--out", type=Path, default=Path("outputs/state_encoder_probe"))
+    parser.add_argument("--out", type=Path, default=Path(out))
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = probe_parser(__doc__, steps=4000, seeds="1,2,3", eval_every=1000, out="outputs/state_encoder_probe")
+    parser.add_argument("--encoders", default=",".join(ENCODERS), help=f"comma-separated, of {list(ENCODERS)}")
     args = parser.parse_args(argv)
     unknown = sorted(set(args.encoders.split(",")) - set(ENCODERS))
     if unknown:
@@ -200,10 +206,15 @@ def main(argv: list[str] | None = None) -> None:
     table = (markdown(runs, frames, args, command) if runs else f"`{command}`\n") + (
         readout_markdown(readouts) if readouts else ""
     )
+    write_report(args.out, table, {"command": command, "runs": runs, "readouts": readouts})
+
+
+def write_report(out: Path, table: str, record: dict) -> None:
+    """Print a probe's table and write it (``probe.md``) and its record (``probe.json``) to ``out``."""
     print(table)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "probe.json").write_text(json.dumps({"command": command, "runs": runs, "readouts": readouts}, indent=1))
-    (args.out / "probe.md").write_text(table)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "probe.json").write_text(json.dumps(record, indent=1))
+    (out / "probe.md").write_text(table)
 
 
 if __name__ == "__main__":
