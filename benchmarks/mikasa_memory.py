@@ -140,7 +140,7 @@ MEMORY_OFF = Variant("DP (memory off)", ("--policy.use_episodic_memory=false",))
 # with the slot embedding in the attention's values too, as first built: its attention settled on fixed slots).
 MEMORY_OFF_ENTITIES_SLOT_VALUES = Variant("DP (memory off) + entity state", MEMORY_OFF.flags, entity_state=True)
 # The slot embedding in the keys only: the attended vector is the records' content, so the loss's gradient on
-# which cube to read comes from where the cubes are, not from their random slot embeddings.
+# which cube to read comes from where the cubes are, not from their random slot embeddings (0.22, seed 1).
 MEMORY_OFF_ENTITIES = Variant(
     "DP (memory off) + entity state (slot in keys)",
     (*MEMORY_OFF.flags, "--policy.state_entity_slots=keys"),
@@ -148,7 +148,8 @@ MEMORY_OFF_ENTITIES = Variant(
 )
 # Neither learned to follow the cue in the policy, while the same encoder does under the same diffusion loss with
 # an MLP denoiser: the transformer reads the frames by cross-attention only, next to the diffusion-step token.
-# Add each action token's frame to its input too (`frame_conditioned_actions`).
+# Add each action token's frame to its input too (`frame_conditioned_actions`): offline that made the selection
+# learn on 3 of 3 seeds instead of 2 of 3, here 0.20 with the attention still off the cue (state_encoder_probe.md).
 MEMORY_OFF_ENTITIES_FRAME_ACTIONS = Variant(
     f"{MEMORY_OFF_ENTITIES.name} + frame-conditioned actions",
     (*MEMORY_OFF_ENTITIES.flags, "--policy.frame_conditioned_actions=true"),
