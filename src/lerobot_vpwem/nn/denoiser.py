@@ -2,9 +2,10 @@
 
 Condition tokens are ``[diffusion step, episodic memory x M, working memory x L]`` (M = 0 without episodic
 memory); with ``memory_fusion="mlp"`` every working-memory token first gets a residual MLP of itself and the
-whole memory. With ``frame_conditioned_actions`` every action token's input also gets a linear projection of
-its own frame's condition token (:func:`action_frame_index`), besides reading the condition tokens by attention. Action tokens a_{t-L+1} .. a_{t+H-1} attend causally to each other and, through cross-attention,
+whole memory. Action tokens a_{t-L+1} .. a_{t+H-1} attend causally to each other and, through cross-attention,
 to the step and memory tokens always and to working-memory frame j only if it is not newer than the action.
+With ``frame_conditioned_actions`` every action token's input also gets a linear projection of its own frame's
+condition token (:func:`action_frame_index`), besides reading the condition tokens by attention.
 The condition-token interface (``MemoryConditionedDenoiser``) is shared with ``mamba_denoiser``.
 """
 
@@ -63,8 +64,8 @@ class MemoryConditionedDenoiser(nn.Module):
         frame_conditioned_actions: bool = False,
         n_action_tokens: int = 0,
     ) -> None:
+        self.n_memory_tokens = n_memory_tokens
         self.memory_in = nn.Linear(dim, dim) if n_memory_tokens > 0 else None
-        self.n_condition_memory_tokens = n_memory_tokens
         # In the cross-attention the frames compete with the diffusion-step token (and each other) for every
         # action token's attention, and the encoder learns only through that softmax: offline, on MIKASA
         # RememberColor9 with the cue visible, the state encoder learned to read the cued cube through it on 2 of
@@ -94,7 +95,7 @@ class MemoryConditionedDenoiser(nn.Module):
         projection of each token's own frame's condition token (condition (B, M + L, D))."""
         if self.frame_to_actions is None:
             return actions
-        frames = condition[:, self.n_condition_memory_tokens :].index_select(1, self.action_frames)  # (B, T_a, D)
+        frames = condition[:, self.n_memory_tokens :].index_select(1, self.action_frames)  # (B, T_a, D)
         return actions + self.frame_to_actions(frames)
 
     def encode_condition(self, working: Tensor, episodic: Tensor | None) -> Tensor:
@@ -134,7 +135,6 @@ class CausalTransformerDenoiser(MemoryConditionedDenoiser):
         frame_conditioned_actions: bool = False,
     ):
         super().__init__()
-        self.n_memory_tokens = n_memory_tokens
         self.action_in = nn.Linear(action_dim, dim)
         self.action_pos = nn.Parameter(torch.zeros(1, n_action_tokens, dim))
         self.step_embedding = DiffusionSinusoidalPosEmb(dim)
