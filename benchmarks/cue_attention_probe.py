@@ -14,6 +14,11 @@ reappear; one episode in ``--heldout-every`` held out), under each ``OBJECTIVES`
 - ``diffusion (transformer denoiser + frame-conditioned actions)``: the same with ``frame_conditioned_actions``
   (the frame's condition token also added to the action token's input).
 
+``--phases all`` trains on every frame of the training episodes (the cue and empty phases too, as the policy
+does) and ``--optimizer policy`` with the policy's optimiser (AdamW, weight decay 1e-2, gradient clipping at 10,
+cosine schedule after 100 warm-up steps) instead of Adam at a constant rate: the differences from the policy's
+training that remain.
+
 It reports, on the held-out frames, the attention of the encoder's best head (the one that reads the cued cube
 most) on the cued cube: its mean weight and how often it is the head's argmax (uniform: 1 / cubes).
 
@@ -33,6 +38,7 @@ from pathlib import Path
 
 import torch
 from diffusers import DDPMScheduler
+from diffusers.optimization import get_scheduler
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionSinusoidalPosEmb
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from checkpoints import load_policy
@@ -105,7 +111,12 @@ def fit(frames: dict, objective: str, seed: int, args) -> dict:
     torch.manual_seed(seed)
     encoder = make_model(frames["features"], frames["n_cubes"], "keys", args.dim)[0]
     head = ActionHead(objective, args.dim, frames["features"][ACTION], args.denoiser_layers)
-    optimiser = torch.optim.Adam([*encoder.parameters(), *head.parameters()], lr=args.lr)
+    parameters = [*encoder.parameters(), *head.parameters()]
+    if args.optimizer == "policy":  # VpwemConfig's presets, at the MIKASA benchmark's warm-up
+        optimiser = torch.optim.AdamW(parameters, lr=args.lr, betas=(0.9, 0.999), eps=1e-8, weight_decay=1e-2)
+        schedule = get_scheduler("cosine", optimiser, num_warmup_steps=100, num_training_steps=args.steps)
+    else:
+        optimiser, schedule = torch.optim.Adam(parameters, lr=args.lr), None
     inputs, _ = frames["train"]
     curve = []
     for step in range(1, args.steps + 1):
@@ -114,7 +125,11 @@ def fit(frames: dict, objective: str, seed: int, args) -> dict:
         loss = head.loss(encoder(batch), batch[ACTION])
         optimiser.zero_grad()
         loss.backward()
+        if schedule is not None:
+            nn.utils.clip_grad_norm_(parameters, 10.0)
         optimiser.step()
+        if schedule is not None:
+            schedule.step()
         if step % args.eval_every == 0 or step == args.steps:
             heldout = attention_on_cued(encoder, frames["heldout"][0], frames["cued"]["heldout"])
             curve.append({"step": step, "loss": float(loss.detach()), **heldout})
@@ -122,7 +137,10 @@ def fit(frames: dict, objective: str, seed: int, args) -> dict:
 
 
 def markdown(runs: list[dict], policies: list[dict], frames: dict, args, command: str) -> str:
-    fits = f", {args.steps} steps x batch {args.batch_size}, width {args.dim}" if runs else ""
+    fits = (
+        f", {args.steps} steps x batch {args.batch_size}, width {args.dim}, {args.phases} phases, {args.optimizer} "
+        "optimiser" if runs else ""
+    )
     lines = [
         f"`{command}`: {len(frames['cued']['train'])} training / {len(frames['cued']['heldout'])} held-out frames "
         f"({frames['n_cubes']} cubes: uniform attention {1 / frames['n_cubes']:.3f}){fits}. The entity encoder's "
@@ -148,13 +166,15 @@ def main(argv: list[str] | None = None) -> None:
     parser = probe_parser(__doc__, steps=3000, seeds="1", eval_every=500, out="outputs/cue_attention_probe")
     parser.add_argument("--objectives", default=",".join(OBJECTIVES), help=f"comma-separated, of {list(OBJECTIVES)}")
     parser.add_argument("--denoiser-layers", type=int, default=4, help="the MIKASA benchmark's denoiser depth")
+    parser.add_argument("--phases", choices=("manipulation", "all"), default="manipulation", help="training frames")
+    parser.add_argument("--optimizer", choices=("adam", "policy"), default="adam")
     args = parser.parse_args(argv)
     objectives = [name for name in args.objectives.split(",") if name]
     unknown = sorted(set(objectives) - set(OBJECTIVES))
     if unknown:
         parser.error(f"unknown --objectives {unknown}; choose from {list(OBJECTIVES)}")
     torch.set_num_threads(1)
-    frames = load_frames(args.dataset, args.heldout_every)
+    frames = load_frames(args.dataset, args.heldout_every, train_all_phases=args.phases == "all")
     runs = [fit(frames, objective, int(seed), args) for objective in objectives for seed in args.seeds.split(",")]
     policies = []
     for path in args.policy_path:

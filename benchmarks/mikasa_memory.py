@@ -11,6 +11,8 @@ Tasks (non-privileged state observation unless noted; see ``lerobot_vpwem/envs/m
   (chance 1/5, 1/9); ``rc5_cue_visible`` / ``rc9_cue_visible``: their Markovian upper bounds.
 * ``long``: ``RememberColor3-Long-VLA-v0`` (cue 10-100, gap 50-450, 600 steps).
 * ``rgb``: ``stock`` from the 64x64 base camera + proprio.
+* ``<task>_tcp`` (every state task): the cube positions relative to the TCP instead of in the world frame
+  (``--env.cube_frame=tcp``).
 
 Variants: ``DP-VPWEM`` (recurrent summary cache, the default), ``DP-VPWEM (input cache)`` (the reference
 code's finite receptive field, on the long-delay tasks) and ``DP (memory off)``, all with the same denoiser,
@@ -32,6 +34,7 @@ success.png (per task) and delay.png (success vs delay). Reruns skip finished ru
 from __future__ import annotations
 
 import textwrap
+from dataclasses import replace
 from pathlib import Path
 
 import runner
@@ -130,6 +133,16 @@ TASKS = {
         history_flags(25),
     ),
 }
+# The upper bound's misses with nine cubes end on a neighbour of the cued cube (7-10 cm away) in most episodes:
+# the arm reads the right cube but not precisely enough. Each state task with the cube positions relative to the
+# TCP, so the action toward the chosen cube is its record, scaled.
+TASKS.update(
+    {
+        f"{name}_tcp": replace(task, name=f"{name}_tcp", env={**task.env, "cube_frame": "tcp"})
+        for name, task in TASKS.items()
+        if task.state_entities
+    }
+)
 
 VPWEM = Variant("DP-VPWEM")
 INPUT_CACHE = Variant("DP-VPWEM (input cache)", ("--policy.summary_cache_mode=input",))
@@ -153,6 +166,23 @@ MEMORY_OFF_ENTITIES = Variant(
 MEMORY_OFF_ENTITIES_FRAME_ACTIONS = Variant(
     f"{MEMORY_OFF_ENTITIES.name} + frame-conditioned actions",
     (*MEMORY_OFF_ENTITIES.flags, "--policy.frame_conditioned_actions=true"),
+    entity_state=True,
+)
+# Offline, the encoder learns to read the cued cube from one frame and one action; in the policy (two frames, nine
+# action tokens, AdamW) its attention stayed uniform at 3000 steps, but learned (0.55 on the cued cube, its argmax
+# in 94 % of frames) with one frame, one action and no weight decay (state_encoder_probe.md).
+ONE_FRAME_ONE_ACTION = ("--policy.n_obs_steps=1", "--policy.chunk_size=1")
+ONE_FRAME_FLAGS = (*ONE_FRAME_ONE_ACTION, "--policy.optimizer_weight_decay=0")
+MEMORY_OFF_ONE_FRAME = Variant(
+    f"{MEMORY_OFF.name} + one frame + one action + no weight decay", (*MEMORY_OFF.flags, *ONE_FRAME_FLAGS)
+)
+MEMORY_OFF_ENTITIES_ONE_FRAME_DECAY = Variant(  # which of the three changes it needs: weight decay kept
+    f"{MEMORY_OFF_ENTITIES.name} + one frame + one action", (*MEMORY_OFF_ENTITIES.flags, *ONE_FRAME_ONE_ACTION),
+    entity_state=True,
+)
+MEMORY_OFF_ENTITIES_ONE_FRAME = Variant(
+    f"{MEMORY_OFF_ENTITIES.name} + one frame + one action + no weight decay",
+    (*MEMORY_OFF_ENTITIES.flags, *ONE_FRAME_FLAGS),
     entity_state=True,
 )
 # The cue says which of the cubes that the working memory shows is the target: let the memory rewrite the
@@ -203,19 +233,38 @@ VPWEM_ENCODER_GRAD_GATE_RECON = Variant(
         "--policy.observation_reconstruction_weight=1",
     ),
 )
+# The headline row's misses on `stock` are stopped short of the right cube (docs/results/mikasa_stock.md): the arm
+# settles on a blend of cube positions. Each action token reading its own frame (as in the memory-off rows above)
+# is the conditioning that taught the cube choice offline on 3 of 3 seeds. On `stock` seed 1: 0.74 against 0.86.
+VPWEM_RECIPE_FRAME_ACTIONS = Variant(
+    f"{VPWEM_ENCODER_GRAD_GATE_RECON.name} + frame-conditioned actions",
+    (*VPWEM_ENCODER_GRAD_GATE_RECON.flags, "--policy.frame_conditioned_actions=true"),
+)
+# The one-frame entity-state recipe that took the nine-cube upper bound to 1.00, on the memory task: the working
+# memory is the current frame, the episodic memory carries the cue.
+VPWEM_RECIPE_ENTITIES_ONE_FRAME = Variant(
+    f"{VPWEM_ENCODER_GRAD_GATE_RECON.name} + entity state (slot in keys) + one frame + one action + no weight decay",
+    (*VPWEM_ENCODER_GRAD_GATE_RECON.flags, "--policy.state_entity_slots=keys", *ONE_FRAME_FLAGS),
+    entity_state=True,
+)
 DELAY_TASKS = ("gap5", "gap30", "gap100", "gap300", "long")
 MEMORY_FIXES = [
     VPWEM_BN, VPWEM_COND, VPWEM_RECALL, VPWEM_RESIDUAL, VPWEM_RECALL_COND, VPWEM_RECALL_FUSION, VPWEM_ENCODER_GRAD,
     VPWEM_BN_ENCODER_GRAD, VPWEM_NO_DROPOUT, VPWEM_DROPOUT_HALF, VPWEM_ENCODER_GRAD_GATE_RECON,
+    VPWEM_RECIPE_FRAME_ACTIONS,
 ]
 VARIANTS = {
     name: [
         VPWEM,
         *MEMORY_FIXES,
-        *([INPUT_CACHE] if name in DELAY_TASKS else []),
+        *([INPUT_CACHE] if name.removesuffix("_tcp") in DELAY_TASKS else []),
         MEMORY_OFF,
+        MEMORY_OFF_ONE_FRAME,
         *(
-            [MEMORY_OFF_ENTITIES_SLOT_VALUES, MEMORY_OFF_ENTITIES, MEMORY_OFF_ENTITIES_FRAME_ACTIONS]
+            [
+                MEMORY_OFF_ENTITIES_SLOT_VALUES, MEMORY_OFF_ENTITIES, MEMORY_OFF_ENTITIES_FRAME_ACTIONS,
+                MEMORY_OFF_ENTITIES_ONE_FRAME_DECAY, MEMORY_OFF_ENTITIES_ONE_FRAME, VPWEM_RECIPE_ENTITIES_ONE_FRAME,
+            ]
             if task.state_entities
             else []
         ),

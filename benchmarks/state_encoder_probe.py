@@ -4,9 +4,9 @@ With the cue visible (a ``*_cue_visible`` dataset: the cued colour one-hot in ev
 from the gripper to the cued cube is a function of one frame. This probe trains the policy's own
 ``ObservationEncoder`` (the flat state MLP, or the entity encoder with ``state_entities``, its slot embedding
 in the attention's keys and values or in the keys only: ``ENCODERS``) plus one linear layer
-to regress it, (x, y) of the cued cube minus (x, y) of the gripper, standardised, from single normalised frames
-(min-max to [-1, 1] with the dataset's stats, as the policy's preprocessor does) of the frames after the cubes
-reappear, and reports the mean squared error on training episodes and on held-out episodes (every
+to regress it, (x, y) of the cued cube minus (x, y) of the gripper (a ``--env.cube_frame=tcp`` dataset's cube
+records are that difference already), standardised, from single normalised frames (min-max to [-1, 1] with the
+dataset's stats, as the policy's preprocessor does) of the frames after the cubes reappear, and reports the mean squared error on training episodes and on held-out episodes (every
 ``--heldout-every``-th episode, whose layouts training never saw). 1.0 is the error of predicting the mean.
 
 ``--policy-path`` (repeatable) also reads the target out of a trained policy's frozen encoder (its EMA weights,
@@ -37,13 +37,15 @@ from lerobot_cli import command_line
 from mikasa_memory_probe import cued_colour_column
 from torch import Tensor, nn
 
-from lerobot_vpwem.envs.mikasa import CUBE_FEATURES
+from lerobot_vpwem.envs.mikasa import CUBE_FEATURES, CUBE_FRAMES
 from lerobot_vpwem.nn.encoder import ObservationEncoder
 from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig
 
-def load_frames(root: Path, heldout_every: int) -> dict:
+def load_frames(root: Path, heldout_every: int, train_all_phases: bool = False) -> dict:
     """Normalised inputs (the demo's action among them) and standardised targets of every frame with all cubes
-    visible, split by episode, and each frame's cued colour (``cued``)."""
+    visible, split by episode, and each frame's cued colour (``cued``). ``train_all_phases``: the training split
+    holds every frame of its episodes (cue and empty phases too, as the policy trains; their targets mean
+    nothing), the held-out split still the frames with all cubes visible."""
     dataset = LeRobotDataset(root.name, root=root)
     names = {key: dataset.meta.features[key]["names"] for key in (OBS_STATE, OBS_ENV_STATE)}
     n_cubes = len(cued_colour_column(names[OBS_ENV_STATE]))
@@ -55,17 +57,17 @@ def load_frames(root: Path, heldout_every: int) -> dict:
     env = raw[OBS_ENV_STATE]
     cubes = env[:, : n_cubes * len(CUBE_FEATURES)].unflatten(1, (n_cubes, len(CUBE_FEATURES)))  # (F, n, 4)
     cued = env[:, cue_columns].argmax(1)  # (F,)
-    tcp = raw[OBS_STATE][:, [names[OBS_STATE].index("tcp_x"), names[OBS_STATE].index("tcp_y")]]
-    target = cubes[torch.arange(len(env)), cued, :2] - tcp  # (F, 2)
+    target = cubes[torch.arange(len(env)), cued, :2]  # (F, 2)
+    if names[OBS_ENV_STATE][0] == f"cube0_{CUBE_FRAMES['world'][0]}":  # world frame (else already cube - TCP)
+        target = target - raw[OBS_STATE][:, [names[OBS_STATE].index("tcp_x"), names[OBS_STATE].index("tcp_y")]]
     keep = cubes[:, :, 3].amin(1) > 0.5  # the manipulation phase: every cube is back
     heldout = table["episode_index"] % heldout_every == 0
     inputs = {}
     for key, value in raw.items():
         low, high = (torch.tensor(dataset.meta.stats[key][s], dtype=torch.float32) for s in ("min", "max"))
         inputs[key] = (value - low) / (high - low).clamp(min=1e-8) * 2 - 1
-    train = keep & ~heldout
-    mean, std = target[train].mean(0), target[train].std(0)
-    split = {"train": train, "heldout": keep & heldout}
+    mean, std = target[keep & ~heldout].mean(0), target[keep & ~heldout].std(0)
+    split = {"train": ~heldout if train_all_phases else keep & ~heldout, "heldout": keep & heldout}
     return {
         "features": {key: value.shape[1] for key, value in raw.items()},
         "n_cubes": n_cubes,
@@ -127,14 +129,20 @@ def fit(frames: dict, encoder: str, seed: int, args) -> dict:
 
 def linear_readout(frames: dict, encoder: nn.Module) -> dict:
     """Least-squares linear map (with bias) from the frozen encoder's embeddings of the training frames to the
-    target; its MSE on training and held-out frames."""
+    target; its MSE on training and held-out frames.
+
+    Embeddings are often rank-deficient (dead units, features that sum to the constant): the fit is the SVD's
+    minimum-norm solution in float64, so a direction the training frames do not determine gets no weight
+    rather than one of ~1/eps that turns float32 rounding of held-out frames into error."""
     with torch.no_grad():
         # (F, D + 1): the embedding and a constant
         features = {
-            name: nn.functional.pad(encoder(frames[name][0]), (0, 1), value=1.0) for name in ("train", "heldout")
+            name: nn.functional.pad(encoder(frames[name][0]).double(), (0, 1), value=1.0)
+            for name in ("train", "heldout")
         }
-        weights = torch.linalg.lstsq(features["train"], frames["train"][1]).solution  # (D + 1, 2)
-        return {name: float(((features[name] @ weights - frames[name][1]) ** 2).mean()) for name in features}
+        targets = {name: frames[name][1].double() for name in features}
+        weights = torch.linalg.lstsq(features["train"], targets["train"], driver="gelsd").solution  # (D + 1, 2)
+        return {name: float(((features[name] @ weights - targets[name]) ** 2).mean()) for name in features}
 
 
 def markdown(runs: list[dict], frames: dict, args, command: str) -> str:

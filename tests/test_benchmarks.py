@@ -411,12 +411,31 @@ def test_every_mikasa_state_task_declares_its_cube_records_and_the_entity_row_ha
             continue
         n_colours, _ = parse_task(task.env.get("task", MikasaEnv().task))
         objects, size = task.state_entities
-        names = env_state_names(n_colours, task.env.get("cue_visible", False))
+        names = env_state_names(n_colours, task.env.get("cue_visible", False), task.env.get("cube_frame", "world"))
         assert objects == n_colours and names[objects * size - 1] == f"cube{n_colours - 1}_visible", name
         assert variant in mikasa_memory.VARIANTS[name]
         config = _parse_policy_flags(variant.all_flags(mikasa_memory.BASE_FLAGS, task))
         assert (config.state_entities, config.state_entity_size) == task.state_entities
         assert not config.use_episodic_memory
+
+
+def test_the_one_frame_rows_train_on_one_frame_and_one_action_without_weight_decay_on_top_of_their_base_rows():
+    task = mikasa_memory.TASKS["rc9"]
+    rows = {
+        mikasa_memory.MEMORY_OFF_ONE_FRAME: mikasa_memory.MEMORY_OFF,
+        mikasa_memory.MEMORY_OFF_ENTITIES_ONE_FRAME: mikasa_memory.MEMORY_OFF_ENTITIES,
+        mikasa_memory.VPWEM_RECIPE_ENTITIES_ONE_FRAME: mikasa_memory.VPWEM_ENCODER_GRAD_GATE_RECON,
+    }
+    for row, base in rows.items():
+        assert row in mikasa_memory.VARIANTS["rc9"] and row.name.startswith(base.name)
+        config, base_config = (_parse_policy_flags(v.all_flags(mikasa_memory.BASE_FLAGS, task)) for v in (row, base))
+        assert (config.n_obs_steps, config.chunk_size, config.optimizer_weight_decay) == (1, 1, 0)
+        assert (base_config.n_obs_steps, base_config.chunk_size, base_config.optimizer_weight_decay) == (2, 8, 1e-2)
+        for field in ("use_episodic_memory", "memory_gate", "memory_recall_weight", "compressor_bptt_pushes"):
+            assert getattr(config, field) == getattr(base_config, field), (row.name, field)
+    recipe = mikasa_memory.VPWEM_RECIPE_ENTITIES_ONE_FRAME
+    entities = _parse_policy_flags(recipe.all_flags(mikasa_memory.BASE_FLAGS, task))
+    assert (entities.state_entities, entities.state_entity_slots) == (9, "keys")
 
 
 def test_the_success_plot_lays_out_the_memory_fix_rows_long_names(tmp_path):
@@ -587,7 +606,9 @@ def test_memory_probe_refuses_a_policy_without_episodic_memory(tmp_path):
         memory_probe.load_memory_policy(tmp_path / "model")
 
 
-def _mikasa_shaped_dataset(root: Path, cue_frames: int = 1, length: int = 10, cue_visible: bool = False) -> None:
+def _mikasa_shaped_dataset(
+    root: Path, cue_frames: int = 1, length: int = 10, cue_visible: bool = False, cube_frame: str = "world"
+) -> None:
     """Six episodes, two per cued colour: the cued cube alone visible at the centre for ``cue_frames``, then
     all three at random places (MIKASA's state layout: per cube x, y, z, visible; with ``cue_visible`` the cued
     colour one-hot after them, as in the Markovian upper bound)."""
@@ -595,7 +616,7 @@ def _mikasa_shaped_dataset(root: Path, cue_frames: int = 1, length: int = 10, cu
 
     from lerobot_vpwem.envs.mikasa import env_state_names
 
-    names = env_state_names(3, cue_visible)
+    names = env_state_names(3, cue_visible, cube_frame)
     features = {
         "observation.state": {"dtype": "float32", "shape": (5,), "names": ["s0", "s1", "s2", "tcp_x", "tcp_y"]},
         "observation.environment_state": {"dtype": "float32", "shape": (len(names),), "names": names},
@@ -700,6 +721,21 @@ def test_mikasa_memory_probe_refuses_a_dataset_without_cube_flags():
         mikasa_memory_probe.cued_colour_column(["nut_x", "nut_y"])
 
 
+def test_state_encoder_probe_takes_a_tcp_frame_dataset_s_cued_record_as_the_direction_from_the_gripper(tmp_path):
+    import state_encoder_probe
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    for frame in ("world", "tcp"):  # the same numbers, read as world positions or as cube - TCP
+        _mikasa_shaped_dataset(tmp_path / frame, cue_visible=True, cube_frame=frame)
+        target = state_encoder_probe.load_frames(tmp_path / frame, heldout_every=3)["train"][1]
+        table = LeRobotDataset(frame, root=tmp_path / frame).hf_dataset.with_format("torch")[:]
+        env, state = table["observation.environment_state"], table["observation.state"]
+        train = (env[:, 3:12:4].amin(1) > 0.5) & (table["episode_index"] % 3 != 0)
+        picked = env[:, :12].unflatten(1, (3, 4))[torch.arange(len(env)), env[:, 12:].argmax(1), :2]  # (F, 2)
+        expected = (picked - state[:, 3:5] if frame == "world" else picked)[train]
+        torch.testing.assert_close(target, (expected - expected.mean(0)) / expected.std(0))
+
+
 def test_state_encoder_probe_regresses_the_cued_cube_from_the_gripper_on_held_out_episodes(tmp_path):
     import state_encoder_probe
 
@@ -768,6 +804,16 @@ def test_cue_attention_probe_scores_the_head_that_reads_the_cued_cube(tmp_path):
     frames = state_encoder_probe.load_frames(tmp_path / "data", heldout_every=3)  # episodes 0 and 3 held out
     assert frames["cued"]["train"].tolist() == [1] * 9 + [2] * 9 + [1] * 9 + [2] * 9  # episodes 1, 2, 4, 5
     assert frames["train"][0]["action"].shape == (36, 2)
+    every_phase = state_encoder_probe.load_frames(tmp_path / "data", heldout_every=3, train_all_phases=True)
+    assert every_phase["cued"]["train"].tolist() == [1] * 10 + [2] * 10 + [1] * 10 + [2] * 10  # the cue frames too
+    for key, value in frames["heldout"][0].items():  # held out: still the frames with every cube visible
+        torch.testing.assert_close(every_phase["heldout"][0][key], value, rtol=0, atol=0)
+    assert cue_attention_probe.main(
+        ["--dataset", str(tmp_path / "data"), "--steps", "4", "--eval-every", "2", "--dim", "16", "--denoiser-layers",
+         "1", "--heldout-every", "3", "--objectives", "diffusion (transformer denoiser)", "--phases", "all",
+         "--optimizer", "policy", "--out", str(tmp_path / "policy_optimiser")]
+    ) is None
+    assert "all phases, policy optimiser" in (tmp_path / "policy_optimiser" / "probe.md").read_text()
     assert cue_attention_probe.main(
         ["--dataset", str(tmp_path / "data"), "--steps", "4", "--eval-every", "2", "--seeds", "1,2", "--dim", "16",
          "--denoiser-layers", "1", "--heldout-every", "3", "--out", str(tmp_path / "out")]

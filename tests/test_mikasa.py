@@ -172,6 +172,22 @@ def test_cue_visible_shows_the_cued_colour_at_every_step():
     env.close()
 
 
+def test_tcp_cube_frame_gives_each_visible_cube_relative_to_the_tcp():
+    world, tcp = MikasaRememberColor(), MikasaRememberColor(cube_frame="tcp")
+    (world_obs, _), (tcp_obs, _) = (rollout(e, blind_random_policy(0), seed=5) for e in (world, tcp))
+    assert len(world_obs) == len(tcp_obs) == world.episode_length + 1
+    for a, b in zip(world_obs, tcp_obs, strict=True):  # the same episode, bit for bit: only the frame differs
+        np.testing.assert_array_equal(a["agent_pos"], b["agent_pos"])
+        cubes_world, cubes_tcp = a["environment_state"].reshape(3, 4), b["environment_state"].reshape(3, 4)
+        visible = cubes_world[:, 3:]
+        np.testing.assert_array_equal(cubes_tcp[:, 3:], visible)
+        # agent_pos[18:21] is the TCP position; hidden cubes stay zero in both frames
+        np.testing.assert_allclose(cubes_tcp[:, :3], (cubes_world[:, :3] - a["agent_pos"][18:21]) * visible, atol=1e-6)
+    assert tcp.env_state_names == env_state_names(3, cube_frame="tcp")
+    world.close()
+    tcp.close()
+
+
 def test_privileged_oracle_never_reaches_the_observation(env):
     obs, _ = env.reset(seed=0)
     assert set(obs) == {"agent_pos", "environment_state"}  # no oracle_info / goal_pose keys

@@ -6,7 +6,7 @@ import sys
 import pytest
 
 from lerobot_vpwem.envs import MikasaEnv
-from lerobot_vpwem.envs.mikasa import TASKS, resolve_phases
+from lerobot_vpwem.envs.mikasa import TASKS, env_state_names, resolve_phases
 from lerobot_vpwem.envs.vulkan import read_env_file
 
 
@@ -34,6 +34,17 @@ def test_cue_visible_upper_bound_adds_the_one_hot_cue_in_state_mode_only():
     assert cfg.features["environment_state"].shape == (15,) and cfg.gym_kwargs["cue_visible"] is True
     with pytest.raises(ValueError, match="obs_type='agent_pos'"):
         MikasaEnv(cue_visible=True, obs_type="pixels_agent_pos")
+
+
+def test_tcp_cube_frame_renames_the_cube_records_keeps_their_shape_and_refuses_bad_input():
+    cfg = MikasaEnv(task="RememberColor9-VLA-v0", cue_visible=True, cube_frame="tcp")
+    assert cfg.features["environment_state"].shape == (45,) and cfg.gym_kwargs["cube_frame"] == "tcp"
+    names = env_state_names(9, True, "tcp")
+    assert names[:4] == ["cube0_dx_tcp", "cube0_dy_tcp", "cube0_dz_tcp", "cube0_visible"] and names[-1] == "cue_8"
+    with pytest.raises(ValueError, match=r"choose one of \['tcp', 'world'\]"):
+        MikasaEnv(cube_frame="gripper")
+    with pytest.raises(ValueError, match="obs_type='agent_pos'"):
+        MikasaEnv(cube_frame="tcp", obs_type="pixels_agent_pos")
 
 
 def test_phase_lengths():

@@ -127,11 +127,13 @@ class MikasaEnv(_TaskKnobsEnv):
     observation_height: int = 128
     observation_width: int = 128
     cue_visible: bool = False  # the Markovian upper bound: the cued colour (one-hot) in every observation
+    cube_frame: str = "world"  # "tcp": cube positions relative to the TCP (cube - TCP) in environment_state
     features_map: dict[str, str] = field(default_factory=_mikasa_features_map)
 
     def __post_init__(self):
         check_obs_type(self.obs_type)
         mikasa.check_cue_visible(self.cue_visible, self.obs_type)
+        mikasa.check_cube_frame(self.cube_frame, self.obs_type)
         n_colours, _ = mikasa.parse_task(self.task)  # refuses the broken RL RememberColor*-v0
         _, _, self.episode_length = mikasa.resolve_phases(
             self.task, self.cue_steps, self.empty_steps, self.episode_length
@@ -142,7 +144,7 @@ class MikasaEnv(_TaskKnobsEnv):
             self.obs_type,
             self.observation_height,
             self.observation_width,
-            env_state_dim=len(mikasa.env_state_names(n_colours, self.cue_visible)),
+            env_state_dim=len(mikasa.env_state_names(n_colours, self.cue_visible, self.cube_frame)),
         )
 
     @property

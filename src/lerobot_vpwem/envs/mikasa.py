@@ -26,6 +26,9 @@ Observation (``obs_type``):
   "not parked at z = 1000", so hidden cubes read as zero. During the cue only the cued cube is visible
   (at the centre), during the gap none, afterwards all: after the cue no observation depends on the
   answer. MIKASA's own ``state`` mode appends ``oracle_info`` (the answer) and is never used here.
+  ``cube_frame="tcp"`` gives each cube's position relative to the TCP (cube - TCP) instead of in the world
+  frame: the delta-position action toward the chosen cube is then that cube's record, scaled, with no
+  subtraction of the proprio's TCP position left for the policy to learn.
   ``cue_visible=True`` (the Markovian upper bound of a memory benchmark) appends the cued colour as a
   one-hot (``cue_k``) to every observation.
 * ``pixels_agent_pos``: ``pixels`` = RGB of the base camera (HWC uint8) and the same proprio ``agent_pos``.
@@ -101,11 +104,20 @@ def parse_task(task: str) -> tuple[int, bool]:
 
 
 CUBE_FEATURES = ("x", "y", "z", "visible")  # one cube's record in ``environment_state``
+# The frame of the cube positions in ``environment_state`` -> the names of one cube's record.
+CUBE_FRAMES = {"world": CUBE_FEATURES, "tcp": ("dx_tcp", "dy_tcp", "dz_tcp", "visible")}
 
 
-def env_state_names(n_colours: int, cue_visible: bool = False) -> list[str]:
-    cubes = [f"cube{k}_{f}" for k in range(n_colours) for f in CUBE_FEATURES]
+def env_state_names(n_colours: int, cue_visible: bool = False, cube_frame: str = "world") -> list[str]:
+    cubes = [f"cube{k}_{f}" for k in range(n_colours) for f in CUBE_FRAMES[cube_frame]]
     return cubes + ([f"cue_{k}" for k in range(n_colours)] if cue_visible else [])
+
+
+def check_cube_frame(cube_frame: str, obs_type: str) -> None:
+    if cube_frame not in CUBE_FRAMES:
+        raise ValueError(f"cube_frame={cube_frame!r}: choose one of {sorted(CUBE_FRAMES)}")
+    if cube_frame != "world" and obs_type != "agent_pos":
+        raise ValueError(f"cube_frame={cube_frame!r} sets the state's cube features: use obs_type='agent_pos'")
 
 
 def check_cue_visible(cue_visible: bool, obs_type: str) -> None:
@@ -206,11 +218,14 @@ class MikasaRememberColor(gym.Env):
         observation_height: int = 128,
         observation_width: int = 128,
         cue_visible: bool = False,
+        cube_frame: str = "world",
     ):
         check_obs_type(obs_type)
         check_cue_visible(cue_visible, obs_type)
+        check_cube_frame(cube_frame, obs_type)
         self.n_colours, _ = parse_task(task)
         self.cue_visible = cue_visible
+        self.cube_frame = cube_frame
         self.cue_range, self.empty_range, self.episode_length = resolve_phases(
             task, cue_steps, empty_steps, episode_length
         )
@@ -218,7 +233,7 @@ class MikasaRememberColor(gym.Env):
         self.render_mode = render_mode
         self.task = task
         self.state_names = list(PROPRIO_NAMES)
-        self.env_state_names = env_state_names(self.n_colours, cue_visible)
+        self.env_state_names = env_state_names(self.n_colours, cue_visible, cube_frame)
         self.action_names = list(ACTION_NAMES)
 
         from lerobot_vpwem.envs.vulkan import configure_vulkan
@@ -343,8 +358,10 @@ class MikasaRememberColor(gym.Env):
         ).astype(np.float32)
         obs = {"agent_pos": proprio}
         if self.obs_type == "agent_pos":
-            cubes = self.cube_positions()
+            cubes = self.cube_positions()  # (n_colours, 3), world frame
             visible = (cubes[:, 2] < HIDDEN_Z).astype(np.float32)[:, None]
+            if self.cube_frame == "tcp":
+                cubes = cubes - self.tcp_position
             state = [np.concatenate([cubes * visible, visible], axis=1).reshape(-1)]
             if self.cue_visible:  # the upper bound: the cued colour, one-hot, at every step
                 state.append(np.eye(self.n_colours)[self.target_index])
