@@ -170,14 +170,21 @@ MEMORY_OFF_ENTITIES_FRAME_ACTIONS = Variant(
 )
 # Offline, the encoder learns to read the cued cube from one frame and one action; in the policy (two frames, nine
 # action tokens, AdamW) its attention stayed uniform at 3000 steps, but learned (0.55 on the cued cube, its argmax
-# in 94 % of frames) with one frame, one action and no weight decay (state_encoder_probe.md).
+# in 94 % of frames) with one frame, one action and no weight decay (state_encoder_probe.md). At 12,000 steps that
+# row scores 1.00 on seeds 1-3; with the flat state MLP instead 0.46 (seed 1).
 ONE_FRAME_ONE_ACTION = ("--policy.n_obs_steps=1", "--policy.chunk_size=1")
-ONE_FRAME_FLAGS = (*ONE_FRAME_ONE_ACTION, "--policy.optimizer_weight_decay=0")
+NO_WEIGHT_DECAY = ("--policy.optimizer_weight_decay=0",)
+ONE_FRAME_FLAGS = (*ONE_FRAME_ONE_ACTION, *NO_WEIGHT_DECAY)
 MEMORY_OFF_ONE_FRAME = Variant(
     f"{MEMORY_OFF.name} + one frame + one action + no weight decay", (*MEMORY_OFF.flags, *ONE_FRAME_FLAGS)
 )
-MEMORY_OFF_ENTITIES_ONE_FRAME_DECAY = Variant(  # which of the three changes it needs: weight decay kept
+# Which of the three changes it needs: weight decay kept (0.12, seed 1), or two frames and nine action tokens kept.
+MEMORY_OFF_ENTITIES_ONE_FRAME_DECAY = Variant(
     f"{MEMORY_OFF_ENTITIES.name} + one frame + one action", (*MEMORY_OFF_ENTITIES.flags, *ONE_FRAME_ONE_ACTION),
+    entity_state=True,
+)
+MEMORY_OFF_ENTITIES_NO_DECAY = Variant(
+    f"{MEMORY_OFF_ENTITIES.name} + no weight decay", (*MEMORY_OFF_ENTITIES.flags, *NO_WEIGHT_DECAY),
     entity_state=True,
 )
 MEMORY_OFF_ENTITIES_ONE_FRAME = Variant(
@@ -263,7 +270,8 @@ VARIANTS = {
         *(
             [
                 MEMORY_OFF_ENTITIES_SLOT_VALUES, MEMORY_OFF_ENTITIES, MEMORY_OFF_ENTITIES_FRAME_ACTIONS,
-                MEMORY_OFF_ENTITIES_ONE_FRAME_DECAY, MEMORY_OFF_ENTITIES_ONE_FRAME, VPWEM_RECIPE_ENTITIES_ONE_FRAME,
+                MEMORY_OFF_ENTITIES_ONE_FRAME_DECAY, MEMORY_OFF_ENTITIES_NO_DECAY, MEMORY_OFF_ENTITIES_ONE_FRAME,
+                VPWEM_RECIPE_ENTITIES_ONE_FRAME,
             ]
             if task.state_entities
             else []
