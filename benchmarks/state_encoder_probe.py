@@ -6,8 +6,9 @@ from the gripper to the cued cube is a function of one frame. This probe trains 
 in the attention's keys and values or in the keys only: ``ENCODERS``) plus one linear layer
 to regress it, (x, y) of the cued cube minus (x, y) of the gripper (a ``--env.cube_frame=tcp`` dataset's cube
 records are that difference already), standardised, from single normalised frames (min-max to [-1, 1] with the
-dataset's stats, as the policy's preprocessor does) of the frames after the cubes reappear, and reports the mean squared error on training episodes and on held-out episodes (every
-``--heldout-every``-th episode, whose layouts training never saw). 1.0 is the error of predicting the mean.
+dataset's stats, as the policy's preprocessor does) of the frames after the cubes reappear, and reports the mean
+squared error on training episodes and on held-out episodes (every ``--heldout-every``-th episode, whose layouts
+training never saw). 1.0 is the error of predicting the mean.
 
 ``--policy-path`` (repeatable) also reads the target out of a trained policy's frozen encoder (its EMA weights,
 as inference runs them) with a least-squares linear map fitted on the training episodes: whether the policy's
