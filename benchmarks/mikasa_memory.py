@@ -178,7 +178,8 @@ ONE_FRAME_FLAGS = (*ONE_FRAME_ONE_ACTION, *NO_WEIGHT_DECAY)
 MEMORY_OFF_ONE_FRAME = Variant(
     f"{MEMORY_OFF.name} + one frame + one action + no weight decay", (*MEMORY_OFF.flags, *ONE_FRAME_FLAGS)
 )
-# Which of the three changes it needs: weight decay kept (0.12, seed 1), or two frames and nine action tokens kept.
+# Which of the three changes it needs: weight decay kept (0.12, seed 1), or two frames and nine action tokens kept
+# (0.30): both.
 MEMORY_OFF_ENTITIES_ONE_FRAME_DECAY = Variant(
     f"{MEMORY_OFF_ENTITIES.name} + one frame + one action", (*MEMORY_OFF_ENTITIES.flags, *ONE_FRAME_ONE_ACTION),
     entity_state=True,
