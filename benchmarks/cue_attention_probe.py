@@ -38,7 +38,6 @@ from pathlib import Path
 
 import torch
 from diffusers import DDPMScheduler
-from diffusers.optimization import get_scheduler
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionSinusoidalPosEmb
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from checkpoints import load_policy
@@ -47,6 +46,7 @@ from state_encoder_probe import load_frames, make_model, probe_parser, write_rep
 from torch import Tensor, nn
 
 from lerobot_vpwem.nn.denoiser import CausalTransformerDenoiser
+from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig
 
 OBJECTIVES = (
     "regression",
@@ -112,11 +112,13 @@ def fit(frames: dict, objective: str, seed: int, args) -> dict:
     encoder = make_model(frames["features"], frames["n_cubes"], "keys", args.dim)[0]
     head = ActionHead(objective, args.dim, frames["features"][ACTION], args.denoiser_layers)
     parameters = [*encoder.parameters(), *head.parameters()]
-    if args.optimizer == "policy":  # VpwemConfig's presets, at the MIKASA benchmark's warm-up
-        optimiser = torch.optim.AdamW(parameters, lr=args.lr, betas=(0.9, 0.999), eps=1e-8, weight_decay=1e-2)
-        schedule = get_scheduler("cosine", optimiser, num_warmup_steps=100, num_training_steps=args.steps)
+    if args.optimizer == "policy":  # the policy's own presets (what lerobot-train builds), at the benchmark's warm-up
+        config = VpwemConfig(device="cpu", optimizer_lr=args.lr, scheduler_warmup_steps=100)
+        preset = config.get_optimizer_preset()
+        optimiser, clip = preset.build(parameters), preset.grad_clip_norm
+        schedule = config.get_scheduler_preset().build(optimiser, args.steps)
     else:
-        optimiser, schedule = torch.optim.Adam(parameters, lr=args.lr), None
+        optimiser, clip, schedule = torch.optim.Adam(parameters, lr=args.lr), None, None
     inputs, _ = frames["train"]
     curve = []
     for step in range(1, args.steps + 1):
@@ -125,8 +127,8 @@ def fit(frames: dict, objective: str, seed: int, args) -> dict:
         loss = head.loss(encoder(batch), batch[ACTION])
         optimiser.zero_grad()
         loss.backward()
-        if schedule is not None:
-            nn.utils.clip_grad_norm_(parameters, 10.0)
+        if clip is not None:
+            nn.utils.clip_grad_norm_(parameters, clip)
         optimiser.step()
         if schedule is not None:
             schedule.step()

@@ -133,9 +133,10 @@ TASKS = {
         history_flags(25),
     ),
 }
-# The upper bound's misses with nine cubes end on a neighbour of the cued cube (7-10 cm away) in most episodes:
-# the arm reads the right cube but not precisely enough. Each state task with the cube positions relative to the
-# TCP, so the action toward the chosen cube is its record, scaled.
+# The nine-cube upper bound's misses mostly end on a neighbour of the cued cube (12 of 22 at the nearest or
+# second-nearest, 7-20 cm away): it reads roughly where the cube is. Each state task with the cube positions relative
+# to the TCP, so the action toward the chosen cube is its record, scaled (offline no better for the flat MLP:
+# docs/results/state_encoder_probe.md).
 TASKS.update(
     {
         f"{name}_tcp": replace(task, name=f"{name}_tcp", env={**task.env, "cube_frame": "tcp"})
