@@ -42,6 +42,7 @@ from lerobot.policies.diffusion.modeling_diffusion import DiffusionSinusoidalPos
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from checkpoints import load_policy
 from lerobot_cli import command_line
+from mikasa_memory_probe import attention_on_cued
 from state_encoder_probe import load_frames, make_model, probe_parser, write_report
 from torch import Tensor, nn
 
@@ -97,14 +98,11 @@ class ActionHead(nn.Module):
         return ((predicted - actions) ** 2).mean()
 
 
-def attention_on_cued(encoder: nn.Module, inputs: dict, cued: Tensor) -> dict:
-    """The best head's mean weight on the cued cube and how often the cued cube is its argmax."""
+def encoder_attention_on_cued(encoder: nn.Module, inputs: dict, cued: Tensor) -> dict:
+    """The entity encoder's best head on frames ``inputs`` whose cued cube is ``cued`` (F,)."""
     with torch.no_grad():
         weights = encoder.entity_state.attention_weights(inputs[OBS_STATE], inputs[OBS_ENV_STATE])  # (F, H, E)
-    on_cued = weights[torch.arange(len(cued)), :, cued]  # (F, H)
-    argmax = (weights.argmax(-1) == cued[:, None]).float()  # (F, H)
-    best = int(on_cued.mean(0).argmax())
-    return {"head": best, "weight": float(on_cued[:, best].mean()), "argmax": float(argmax[:, best].mean())}
+    return attention_on_cued(weights, cued)
 
 
 def fit(frames: dict, objective: str, seed: int, args) -> dict:
@@ -133,7 +131,7 @@ def fit(frames: dict, objective: str, seed: int, args) -> dict:
         if schedule is not None:
             schedule.step()
         if step % args.eval_every == 0 or step == args.steps:
-            heldout = attention_on_cued(encoder, frames["heldout"][0], frames["cued"]["heldout"])
+            heldout = encoder_attention_on_cued(encoder, frames["heldout"][0], frames["cued"]["heldout"])
             curve.append({"step": step, "loss": float(loss.detach()), **heldout})
     return {"objective": objective, "seed": seed, "curve": curve, **curve[-1]}
 
@@ -184,7 +182,7 @@ def main(argv: list[str] | None = None) -> None:
         encoder = policy.inference_model.encoder
         if encoder.entity_state is None:
             raise SystemExit(f"{path} reads its state with the flat MLP: train it with `--policy.state_entities`.")
-        policies.append({"policy": str(path), **attention_on_cued(encoder, frames["heldout"][0], frames["cued"]["heldout"])})
+        policies.append({"policy": str(path), **encoder_attention_on_cued(encoder, frames["heldout"][0], frames["cued"]["heldout"])})
     command = command_line(["benchmarks/cue_attention_probe.py", *(sys.argv[1:] if argv is None else argv)])
     table = markdown(runs, policies, frames, args, command)
     write_report(args.out, table, {"command": command, "runs": runs, "policies": policies})

@@ -256,11 +256,25 @@ VPWEM_RECIPE_ENTITIES_ONE_FRAME = Variant(
     (*VPWEM_ENCODER_GRAD_GATE_RECON.flags, "--policy.state_entity_slots=keys", *ONE_FRAME_FLAGS),
     entity_state=True,
 )
+# That row's encoder builds its query from the current frame, which on rc9 no longer shows the cue (0.24, H 0.30):
+# let the episodic memory query the newest frame's cubes (`state_entity_memory_query`), as the cue-visible
+# frame's own features do in the upper bound.
+VPWEM_RECIPE_MEMORY_QUERY = Variant(
+    f"{VPWEM_RECIPE_ENTITIES_ONE_FRAME.name} + memory-queried cubes",
+    (*VPWEM_RECIPE_ENTITIES_ONE_FRAME.flags, "--policy.state_entity_memory_query=true"),
+    entity_state=True,
+)
+# The same three changes on the headline row with the flat state MLP (any task): cheaper steps, and the upper
+# bound's flat MLP gained from them too (0.34 -> 0.46 on rc9_cue_visible).
+VPWEM_RECIPE_ONE_FRAME = Variant(
+    f"{VPWEM_ENCODER_GRAD_GATE_RECON.name} + one frame + one action + no weight decay",
+    (*VPWEM_ENCODER_GRAD_GATE_RECON.flags, *ONE_FRAME_FLAGS),
+)
 DELAY_TASKS = ("gap5", "gap30", "gap100", "gap300", "long")
 MEMORY_FIXES = [
     VPWEM_BN, VPWEM_COND, VPWEM_RECALL, VPWEM_RESIDUAL, VPWEM_RECALL_COND, VPWEM_RECALL_FUSION, VPWEM_ENCODER_GRAD,
     VPWEM_BN_ENCODER_GRAD, VPWEM_NO_DROPOUT, VPWEM_DROPOUT_HALF, VPWEM_ENCODER_GRAD_GATE_RECON,
-    VPWEM_RECIPE_FRAME_ACTIONS,
+    VPWEM_RECIPE_FRAME_ACTIONS, VPWEM_RECIPE_ONE_FRAME,
 ]
 VARIANTS = {
     name: [
@@ -273,7 +287,7 @@ VARIANTS = {
             [
                 MEMORY_OFF_ENTITIES_SLOT_VALUES, MEMORY_OFF_ENTITIES, MEMORY_OFF_ENTITIES_FRAME_ACTIONS,
                 MEMORY_OFF_ENTITIES_ONE_FRAME_DECAY, MEMORY_OFF_ENTITIES_NO_DECAY, MEMORY_OFF_ENTITIES_ONE_FRAME,
-                VPWEM_RECIPE_ENTITIES_ONE_FRAME,
+                VPWEM_RECIPE_ENTITIES_ONE_FRAME, VPWEM_RECIPE_MEMORY_QUERY,
             ]
             if task.state_entities
             else []

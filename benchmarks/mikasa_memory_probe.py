@@ -15,6 +15,10 @@ means over the mean norm), how well the cued colour can be read from
   ``condition_layers > 0`` or ``memory_fusion="mlp"`` the memory can rewrite them, otherwise they equal
   ``working`` up to a linear map.
 
+With ``state_entity_memory_query`` it also reports how the memory reads the cubes of the newest frame (the
+cube records are in colour order, so the cued colour is the cued cube): the best head's mean weight on the
+cued cube and how often that cube is its argmax (uniform: 1 / n_colours).
+
 ``--frame-loss-episodes N`` also measures the diffusion loss at every episode frame t on the last N demos
 (``noise_draws`` draws of noise and diffusion step per sample, seeded by t, so two checkpoints of one dataset
 see the same draws): where in the episode the memory lowers the loss, and so where the cue can pay at all
@@ -73,11 +77,24 @@ def probe(policy, preprocessor, dataset: LeRobotDataset, frames: list[int], n_ep
             batch = preprocessor(default_collate([dataset[int(starts[i]) + t] for i in keep]))
             working, episodic, info = policy.encode_history(batch)  # (E, L, D), (E, M, D)
             episodic = model.normalize_memory(episodic)
-            condition = model.denoiser.encode_condition(working, episodic)[:, episodic.shape[1] :]  # (E, L, D)
+            condition = policy.condition_tokens(batch)[:, episodic.shape[1] :]  # (E, L, D)
             pushed = info["memory_frames"]
             for what, features in (("working", working), ("memory", episodic), ("condition", condition)):
                 rows.append({"frame": t, "what": what, "pushed": pushed, **_separation(features.flatten(1), labels[keep])})
+            if model.object_read is not None:
+                env_state = batch[OBS_ENV_STATE][:, -1] if batch[OBS_ENV_STATE].dim() == 3 else batch[OBS_ENV_STATE]
+                weights = model.object_read.attention_weights(model.encoder.entity_state, env_state, working[:, -1], episodic)
+                rows.append({"frame": t, "what": "memory's read of the cubes", **attention_on_cued(weights, labels[keep])})
     return rows
+
+
+def attention_on_cued(weights: torch.Tensor, cued: torch.Tensor) -> dict:
+    """weights (F, heads, cubes) over frames whose cued cube is cued (F,): the best head (the one that reads the
+    cued cube most), its mean weight on the cued cube and how often that cube is its argmax."""
+    on_cued = weights[torch.arange(len(cued)), :, cued]  # (F, heads)
+    best = int(on_cued.mean(0).argmax())
+    argmax = (weights[:, best].argmax(-1) == cued).float().mean()
+    return {"head": best, "weight": float(on_cued[:, best].mean()), "argmax": float(argmax)}
 
 
 def frame_loss(policy, preprocessor, dataset: LeRobotDataset, n_episodes: int, noise_draws: int) -> list[dict]:
@@ -110,9 +127,15 @@ def _separation(features: torch.Tensor, labels: torch.Tensor) -> dict:
 
 def table(rows: list[dict]) -> str:
     lines = ["| frame t | what | frames pushed | accuracy | cue shift |", "|---|---|---|---|---|"]
+    reads = [row for row in rows if "weight" in row]
     for row in rows:
+        if row in reads:
+            continue
         pushed = f"{row['pushed']:.1f}" if "pushed" in row else "-"
         lines.append(f"| {row['frame']} | {row['what']} | {pushed} | {row['accuracy']:.2f} | {row['cue_shift']:.3f} |")
+    if reads:
+        lines += ["", "| frame t | memory's read: weight on the cued cube | cued cube is its argmax |", "|---|---|---|"]
+        lines += [f"| {r['frame']} | {r['weight']:.3f} | {r['argmax']:.2f} |" for r in reads]
     return "\n".join(lines)
 
 

@@ -425,6 +425,7 @@ def test_the_one_frame_rows_train_on_one_frame_and_one_action_without_weight_dec
         mikasa_memory.MEMORY_OFF_ONE_FRAME: mikasa_memory.MEMORY_OFF,
         mikasa_memory.MEMORY_OFF_ENTITIES_ONE_FRAME: mikasa_memory.MEMORY_OFF_ENTITIES,
         mikasa_memory.VPWEM_RECIPE_ENTITIES_ONE_FRAME: mikasa_memory.VPWEM_ENCODER_GRAD_GATE_RECON,
+        mikasa_memory.VPWEM_RECIPE_ONE_FRAME: mikasa_memory.VPWEM_ENCODER_GRAD_GATE_RECON,
     }
     for row, base in rows.items():
         assert row in mikasa_memory.VARIANTS["rc9"] and row.name.startswith(base.name)
@@ -678,6 +679,23 @@ def test_mikasa_memory_probe_reads_the_cue_from_the_demos(tmp_path):
     assert json.loads((tmp_path / "probe" / "probe.json").read_text())["replay_max_relative_difference"] < 1e-4
 
 
+def test_mikasa_memory_probe_scores_how_the_memory_reads_the_cubes(tmp_path):
+    _mikasa_shaped_dataset(tmp_path / "data")
+    _save_mikasa_shaped_policy(
+        tmp_path / "model", tmp_path / "data", state_entities=3, state_entity_size=4, state_entity_memory_query=True,
+        history_sampling="dense", memory_frame_choice="first",
+    )
+    args = ["--policy-path", str(tmp_path / "model"), "--dataset", str(tmp_path / "data"), "--frames", "1,3",
+            "--replay", "0", "--out", str(tmp_path / "probe")]
+    assert mikasa_memory_probe.main(args) == 0
+    reads = [r for r in json.loads((tmp_path / "probe" / "probe.json").read_text())["rows"] if "weight" in r]
+    assert [r["frame"] for r in reads] == [1, 3]
+    assert all(1 / 3 - 0.2 < r["weight"] <= 1 and 0 <= r["argmax"] <= 1 for r in reads)
+    assert "| frame t | memory's read: weight on the cued cube | cued cube is its argmax |" in (
+        (tmp_path / "probe" / "probe.md").read_text()
+    )
+
+
 @pytest.mark.parametrize(
     "training_frames, matches",
     [({"history_sampling": "dense", "memory_frame_choice": "first"}, True),  # the frames inference pushes
@@ -797,7 +815,7 @@ def test_cue_attention_probe_scores_the_head_that_reads_the_cued_cube(tmp_path):
     weights[0, 1] = torch.tensor([0.2, 0.7, 0.1])  # except once, where it mostly reads cube 1
     encoder = types.SimpleNamespace(entity_state=types.SimpleNamespace(attention_weights=lambda robot, env: weights))
     inputs = {"observation.state": torch.zeros(4, 1), "observation.environment_state": torch.zeros(4, 1)}
-    score = cue_attention_probe.attention_on_cued(encoder, inputs, cued)
+    score = cue_attention_probe.encoder_attention_on_cued(encoder, inputs, cued)
     assert score["head"] == 1 and score["weight"] == pytest.approx((0.2 + 3) / 4) and score["argmax"] == 0.75
 
     _mikasa_shaped_dataset(tmp_path / "data", cue_visible=True)

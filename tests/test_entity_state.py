@@ -5,7 +5,7 @@ import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
 from lerobot_vpwem.nn.entity_state import EntityStateEncoder
-from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy
+from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy, memory_card_section
 
 from helpers import STATE_DIM, history_batch, tiny_config
 
@@ -94,3 +94,68 @@ def test_bad_entity_layouts_are_refused_with_the_fix():
         VpwemPolicy(entity_config(state_entity_size=5))
     with pytest.raises(ValueError, match="state_entities=0"):
         VpwemPolicy(tiny_config(state_entities=3, state_entity_size=4))  # no environment state at all
+
+
+def test_the_memory_query_reads_the_newest_frames_objects_and_trains_the_record_encoder():
+    torch.manual_seed(0)
+    policy = VpwemPolicy(entity_config(state_entity_memory_query=True, state_entity_slots="keys"))
+    model = policy.model
+    working, episodic, env = torch.randn(3, 2, 32), torch.randn(3, 2, 32), torch.randn(3, ENV_DIM)
+    base = model.condition(working, episodic, env)  # (B, M + L, D)
+    assert base.shape == (3, 2 + 2, 32)
+    other_memory = episodic.clone()
+    other_memory[:, 0] += 2.0
+    weights = model.object_read.attention_weights(model.encoder.entity_state, env, working[:, -1], episodic)
+    moved = model.object_read.attention_weights(model.encoder.entity_state, env, working[:, -1], other_memory)
+    assert weights.shape == (3, policy.config.state_entity_heads, OBJECTS)
+    torch.testing.assert_close(weights.sum(-1), torch.ones(3, policy.config.state_entity_heads))
+    assert not torch.allclose(weights, moved, atol=1e-4)  # the memory decides which object is read
+    other_objects = env.clone()
+    other_objects[:, :RECORD] += 3.0
+    plain = model.denoiser.encode_condition(working, episodic)
+    assert not torch.allclose(model.condition(working, episodic, other_objects), base, atol=1e-4)
+    assert not torch.allclose(plain, base, atol=1e-4)  # without the read the newest token differs
+    with pytest.raises(ValueError, match="keep the key in the batch"):
+        model.condition(working, episodic, None)
+
+    policy.config.dataset_fps = 10
+    episodes = {
+        "observation.state": torch.randn(4, 30, STATE_DIM),
+        "observation.environment_state": torch.randn(4, 30, ENV_DIM),
+    }
+    loss, _ = policy(history_batch(policy.config, episodes, torch.randint(5, 30, (4,))))
+    loss.backward()
+    assert model.object_read.from_memory.weight.grad.abs().sum() > 0
+    assert model.encoder.entity_state.entity[0].weight.grad.abs().sum() > 0
+    assert "keys, read again by the episodic memory |" in memory_card_section(policy.config)
+
+
+@pytest.mark.parametrize("n_obs", [1, 2])
+def test_inference_reads_the_objects_with_the_memory_training_computes(n_obs):
+    """select_action's condition tokens at frame t equal those of the training sample at t."""
+    torch.manual_seed(0)
+    config = entity_config(
+        state_entity_memory_query=True, history_sampling="dense", memory_frame_choice="first", use_ema=False,
+        n_obs_steps=n_obs,
+    )
+    policy = VpwemPolicy(config).eval()
+    policy.config.dataset_fps = 10
+    length = 16
+    episode = {
+        "observation.state": torch.randn(1, length, STATE_DIM),
+        "observation.environment_state": torch.randn(1, length, ENV_DIM),
+    }
+    with torch.no_grad():
+        for t in range(length):
+            policy.observe({key: value[:, t] for key, value in episode.items()})
+            memory = policy.memory_state
+            inference = policy.model.condition(memory.window, policy.episodic_memory, memory.env_state)
+            training = policy.condition_tokens(history_batch(policy.config, episode, torch.tensor([t])))
+            torch.testing.assert_close(training, inference, atol=1e-5, rtol=1e-4)
+
+
+def test_a_memory_query_without_objects_or_memory_is_refused_with_the_fix():
+    with pytest.raises(ValueError, match="needs `state_entities`"):
+        tiny_config(state_entity_memory_query=True)
+    with pytest.raises(ValueError, match="use_episodic_memory=true"):
+        entity_config(state_entity_memory_query=True, use_episodic_memory=False)

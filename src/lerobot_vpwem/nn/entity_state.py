@@ -64,12 +64,16 @@ class EntityStateEncoder(nn.Module):
         """How much each head reads each entity: (N, heads, E), rows sum to 1 (what the read-outs are judged by)."""
         return self._read(robot_state, env_state, need_weights=True)[2]
 
-    def _read(self, robot_state: Tensor | None, env_state: Tensor, need_weights: bool) -> tuple:
-        """(query (N, dim), attended (N, dim), per-head weights (N, heads, E) or None)."""
+    def objects(self, env_state: Tensor) -> tuple[Tensor, Tensor]:
+        """The attention's keys and values over the objects of env_state (N, env_dim): (N, E, dim) each."""
         records = env_state[:, : self.entities_dim].unflatten(1, (self.n_entities, self.entity_size))  # (N, E, k)
         content = self.entity(records)  # (N, E, dim)
         keys = content + self.slot
-        values = keys if self.slot_in_values else content
+        return keys, keys if self.slot_in_values else content
+
+    def _read(self, robot_state: Tensor | None, env_state: Tensor, need_weights: bool) -> tuple:
+        """(query (N, dim), attended (N, dim), per-head weights (N, heads, E) or None)."""
+        keys, values = self.objects(env_state)
         context_inputs = [x for x in (robot_state, env_state[:, self.entities_dim :]) if x is not None]
         query = self.query.expand(len(env_state), -1)  # (N, dim)
         if self.context is not None:
@@ -78,3 +82,39 @@ class EntityStateEncoder(nn.Module):
             query[:, None], keys, values, need_weights=need_weights, average_attn_weights=False
         )  # (N, 1, dim), (N, heads, 1, E)
         return query, attended[:, 0], None if weights is None else weights[:, :, 0]
+
+
+class MemoryQueriedObjectRead(nn.Module):
+    """The newest frame's objects read once more, by a query that the episodic memory writes.
+
+    The entity encoder's query is built from the frame it encodes; on a memory task the selector (the cue
+    colour) is no longer in that frame, so the encoder cannot pick the object, and the memory, which holds the
+    selector, only meets the objects' blend at the denoiser. Here the query is a projection of the memory
+    tokens plus one of the frame's embedding, over the same object keys and values as the encoder's (its
+    record MLP and slots, so what either read learns about the records serves both). The result is added to
+    the newest working-memory token. Frames pushed into the memory are encoded without it, so the recurrence
+    and the embedding store are unchanged."""
+
+    def __init__(self, dim: int, n_memory_tokens: int, heads: int):
+        super().__init__()
+        self.from_memory = nn.Linear(n_memory_tokens * dim, dim)
+        self.from_frame = nn.Linear(dim, dim)
+        self.attend = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.out = nn.Linear(dim, dim)
+
+    def forward(self, objects: EntityStateEncoder, env_state: Tensor, frame: Tensor, memory: Tensor) -> Tensor:
+        """env_state (B, env_dim) and embedding frame (B, D) of the newest frame, memory (B, M, D). Returns the
+        newest working-memory token's residual (B, D)."""
+        return self._read(objects, env_state, frame, memory, need_weights=False)[0]
+
+    def attention_weights(self, objects: EntityStateEncoder, env_state: Tensor, frame: Tensor, memory: Tensor) -> Tensor:
+        """(B, heads, E) how much each head reads each object, rows sum to 1."""
+        return self._read(objects, env_state, frame, memory, need_weights=True)[1]
+
+    def _read(self, objects, env_state, frame, memory, need_weights: bool) -> tuple[Tensor, Tensor | None]:
+        keys, values = objects.objects(env_state)  # (B, E, D) each
+        query = self.from_memory(memory.flatten(1)) + self.from_frame(frame)  # (B, D)
+        attended, weights = self.attend(
+            query[:, None], keys, values, need_weights=need_weights, average_attn_weights=False
+        )  # (B, 1, D), (B, heads, 1, E)
+        return self.out(attended[:, 0]), None if weights is None else weights[:, :, 0]

@@ -29,6 +29,12 @@ class TrainingBatch:
     frame_index: Tensor | None  # (B,) long: episode frame index of the current frame (delta-window memory only)
     history_is_pad: Tensor | None  # (B, T) bool: history slots before the episode start (delta-window memory only)
     index: Tensor | None  # (B,) long: global dataset frame index of the current frame (LeRobot keeps it)
+    histories: bool = True  # False: `observations` are the current frames (embedding store)
+
+    def current_frame(self, key: str) -> Tensor | None:
+        """(B, *feature_shape) the current frame's ``key``; None when the batch does not hold it."""
+        value = self.observations.get(key)
+        return value[:, -1] if value is not None and self.histories else value
 
 
 def check_dataset_meta(dataset_meta) -> None:
@@ -61,7 +67,9 @@ def prepare_training_batch(batch: dict, config, keys: list[str], check_finite: b
         for key, value in {**observations, ACTION: action}.items():
             _check_finite(key, value)
     action_is_pad = batch["action_is_pad"].bool() if "action_is_pad" in batch else None
-    return TrainingBatch(observations, action, action_is_pad, frame_index, history_is_pad, index)
+    return TrainingBatch(
+        observations, action, action_is_pad, frame_index, history_is_pad, index, not config.uses_embedding_store
+    )
 
 
 def prepare_frame_batch(batch: dict, config, keys: list[str]) -> dict[str, Tensor]:

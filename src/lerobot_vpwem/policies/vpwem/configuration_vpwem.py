@@ -125,6 +125,10 @@ class MemoryPolicyConfig(PreTrainedConfig):
     # 0.18 above; the attention settled on fixed slots), or the keys only ("keys": the values are the records'
     # encodings, so the loss's gradient on which object to read comes from the records, not the slots).
     state_entity_slots: str = "keys_values"
+    # The episodic memory reads the newest frame's objects once more (nn/entity_state.py's
+    # MemoryQueriedObjectRead): on a memory task the selector has left the frame, so the encoder's own query
+    # cannot pick the object. Needs `state_entities` and the episodic memory.
+    state_entity_memory_query: bool = False
 
     # --- Contextual memory compressor -------------------------------------------------------------
     use_episodic_memory: bool = True  # False: the plain transformer DP with the same denoiser
@@ -293,6 +297,11 @@ class MemoryPolicyConfig(PreTrainedConfig):
         if self.state_entities:
             _require_divides("state_entity_heads", self.state_entity_heads, self.dim_model)
         _choice("state_entity_slots", self.state_entity_slots, ENTITY_SLOT_MODES)
+        _require(
+            not self.state_entity_memory_query or (self.state_entities > 0 and self.use_episodic_memory),
+            "`state_entity_memory_query` lets the episodic memory read the objects of `observation.environment_state`: "
+            "it needs `state_entities` / `state_entity_size` set and `use_episodic_memory=true`.",
+        )
         _require(self.condition_layers >= 0, f"`condition_layers` must be >= 0, got {self.condition_layers}.")
         if self.condition_layers > 0:
             _require_divides("condition_heads", self.condition_heads, self.dim_model)

@@ -19,6 +19,7 @@ import torch.nn.functional as F  # noqa: N812
 from diffusers.schedulers.scheduling_ddim import DDIMScheduler
 from diffusers.schedulers.scheduling_ddpm import DDPMScheduler
 from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import OBS_ENV_STATE
 from torch import Tensor, nn
 from torch.profiler import record_function  # labels for benchmarks/profile_step.py; no cost when not profiling
 
@@ -27,6 +28,7 @@ from lerobot_vpwem.nn.compressor import CompressorState, ContextualMemoryCompres
 from lerobot_vpwem.nn.denoiser import CausalTransformerDenoiser, MemoryConditionedDenoiser
 from lerobot_vpwem.nn.ema import ExponentialMovingAverage
 from lerobot_vpwem.nn.encoder import ObservationEncoder
+from lerobot_vpwem.nn.entity_state import MemoryQueriedObjectRead
 from lerobot_vpwem.nn.recall import MemoryRecallHead
 from lerobot_vpwem.nn.reconstruction import ObservationReconstructionHead
 from lerobot_vpwem.policies.vpwem.configuration_vpwem import VpwemConfig
@@ -85,7 +87,26 @@ class VpwemModel(nn.Module):
         self.memory_norm = (
             nn.BatchNorm1d(config.dim_model) if config.memory_norm == "batch" and config.use_episodic_memory else nn.Identity()
         )
+        self.object_read = (
+            MemoryQueriedObjectRead(config.dim_model, config.n_memory_tokens, config.state_entity_heads)
+            if config.state_entity_memory_query
+            else None
+        )
         self.denoiser = self.make_denoiser(config)
+
+    def condition(self, working: Tensor, episodic: Tensor | None, env_state: Tensor | None) -> Tensor:
+        """The denoiser's condition tokens (B, M + L, D) from working (B, L, D) and the episodic memory as the
+        denoiser reads it (B, M, D); with ``state_entity_memory_query`` the memory first reads the newest frame's
+        objects (env_state (B, env_dim), normalised) into the newest working token."""
+        if self.object_read is not None:
+            if env_state is None:
+                raise ValueError(
+                    "state_entity_memory_query reads the current frame's `observation.environment_state`, which "
+                    "this batch lacks: keep the key in the batch."
+                )
+            read = self.object_read(self.encoder.entity_state, env_state, working[:, -1], episodic)  # (B, D)
+            working = torch.cat([working[:, :-1], working[:, -1:] + read[:, None]], dim=1)
+        return self.denoiser.encode_condition(working, episodic)
 
     def normalize_memory(self, episodic: Tensor | None) -> Tensor | None:
         """(B, M, D) episodic memory as the denoiser reads it (``memory_norm``)."""
@@ -157,6 +178,7 @@ class InferenceMemory:
     window: Tensor  # (B, L, D) working memory, oldest first
     compressor_state: CompressorState | None  # (B * phases) rows, row b * phases + p; None without episodic memory
     phases: int = 1
+    env_state: Tensor | None = None  # (B, env_dim) the newest frame's environment state (state_entity_memory_query)
 
     @property
     def episodic(self) -> Tensor | None:
@@ -345,7 +367,8 @@ class VpwemPolicy(PreTrainedPolicy):
     def _denoising_loss(self, data: TrainingBatch, history: EncodedHistory) -> tuple[Tensor, Tensor]:
         """Padding-masked diffusion loss per sample (B,) and over the batch (a scalar)."""
         episodic = self._drop_memory(self.model.normalize_memory(history.episodic))
-        loss = self._diffusion_loss(data.action, history.working, episodic)  # (B, T_a, A)
+        condition = self.model.condition(history.working, episodic, data.current_frame(OBS_ENV_STATE))
+        loss = self._diffusion_loss(data.action, condition)  # (B, T_a, A)
         weight = self._loss_weight(data, loss)
         per_sample = (loss * weight).sum(dim=(1, 2)) / weight.sum(dim=(1, 2)).clamp(min=1)
         total = (loss * weight).sum() / weight.sum().clamp(min=1)
@@ -356,6 +379,13 @@ class VpwemPolicy(PreTrainedPolicy):
         data = prepare_training_batch(batch, self.config, self.model.encoder.input_keys, check_finite=True)
         history = self._encode_history(data)
         return history.working, history.episodic, history.info
+
+    def condition_tokens(self, batch: dict[str, Tensor]) -> Tensor:
+        """The denoiser's condition tokens (B, M + L, D) of a LeRobot training batch, without memory dropout."""
+        data = prepare_training_batch(batch, self.config, self.model.encoder.input_keys, check_finite=True)
+        history = self._encode_history(data)
+        episodic = self.model.normalize_memory(history.episodic)
+        return self.model.condition(history.working, episodic, data.current_frame(OBS_ENV_STATE))
 
     def _compress(self, working: Tensor, memory_frames: Tensor, frames: MemoryFrames) -> EncodedHistory:
         """The histories with the episodic memory after a sample's pushes (B, K, D), and the recall error when
@@ -520,12 +550,12 @@ class VpwemPolicy(PreTrainedPolicy):
         keep = torch.rand(episodic.shape[0], device=episodic.device) >= self.config.memory_dropout
         return episodic * keep[:, None, None].to(episodic.dtype)
 
-    def _diffusion_loss(self, actions: Tensor, working: Tensor, episodic: Tensor | None) -> Tensor:
-        """Per-element loss (B, T_a, A) of denoising ``actions`` (B, T_a, A) at random diffusion steps."""
+    def _diffusion_loss(self, actions: Tensor, condition: Tensor) -> Tensor:
+        """Per-element loss (B, T_a, A) of denoising ``actions`` (B, T_a, A) at random diffusion steps, given the
+        condition tokens (B, M + L, D)."""
         noise = torch.randn_like(actions)
         steps = torch.randint(0, self.config.num_train_timesteps, (actions.shape[0],), device=actions.device)
         noisy = self.noise_scheduler.add_noise(actions, noise, steps)
-        condition = self.model.denoiser.encode_condition(working, episodic)
         with record_function("vpwem.denoiser"):
             prediction = self.model.denoiser(noisy, steps, condition)
         target = noise if self.config.prediction_type == "epsilon" else actions
@@ -583,6 +613,7 @@ class VpwemPolicy(PreTrainedPolicy):
         model = self.inference_model
         frame = prepare_frame_batch(batch, self.config, model.encoder.input_keys)
         embedding = model.encoder(frame)  # (B, D)
+        env_state = frame[OBS_ENV_STATE] if model.object_read is not None else None
         batch_size, n_obs = embedding.shape[0], self.config.n_obs_steps
         memory = self._memory
         if memory is not None and self._past_the_longest_training_episode(memory.step + 1):
@@ -595,6 +626,7 @@ class VpwemPolicy(PreTrainedPolicy):
                 window=embedding[:, None].expand(-1, n_obs, -1).clone(),
                 compressor_state=state,
                 phases=phases,
+                env_state=env_state,
             )
             return
         if memory.window.shape[0] != batch_size:
@@ -615,7 +647,7 @@ class VpwemPolicy(PreTrainedPolicy):
                 pushed = model.compressor.push(state.rows(index), leaving, out_frame, push)
                 state = state.with_rows(index, pushed)
         window = torch.cat([memory.window[:, 1:], embedding[:, None]], dim=1)
-        self._memory = InferenceMemory(step=step, window=window, compressor_state=state, phases=phases)
+        self._memory = InferenceMemory(step=step, window=window, compressor_state=state, phases=phases, env_state=env_state)
 
     def _past_the_longest_training_episode(self, step: Tensor) -> bool:
         """step (B,): the new frame's episode index per row (read back only while ``on_long_episode`` still has
@@ -648,11 +680,11 @@ class VpwemPolicy(PreTrainedPolicy):
         """Reverse diffusion for every row of the current memory, ``n_samples`` chunks per row (row-major)."""
         model, memory = self.inference_model, self._memory
         episodic = self.episodic_memory
-        condition = model.denoiser.encode_condition(memory.window, episodic).repeat_interleave(n_samples, dim=0)
+        condition = model.condition(memory.window, episodic, memory.env_state).repeat_interleave(n_samples, dim=0)
         batch_size = condition.shape[0]
         guidance = self.config.memory_guidance_scale
         if guidance != 1.0:  # rows [with memory; without], the latter zeroed as memory dropout zeroes it
-            without = model.denoiser.encode_condition(memory.window, torch.zeros_like(episodic))
+            without = model.condition(memory.window, torch.zeros_like(episodic), memory.env_state)
             condition = torch.cat([condition, without.repeat_interleave(n_samples, dim=0)])  # (2 B n, M + L, D)
         sample = torch.randn(
             batch_size, self.config.n_action_tokens, self.config.action_feature.shape[0],
@@ -689,7 +721,8 @@ def memory_card_section(config: VpwemConfig) -> str:
          "yes" if c.frame_conditioned_actions else "no"),
         ("environment state read as objects (`state_entities` x `state_entity_size`)",
          f"{c.state_entities} x {c.state_entity_size}, slot embedding in the attention's "
-         f"{'keys and values' if c.state_entity_slots == 'keys_values' else 'keys'}" if c.state_entities else "no"),
+         f"{'keys and values' if c.state_entity_slots == 'keys_values' else 'keys'}"
+         f"{', read again by the episodic memory' if c.state_entity_memory_query else ''}" if c.state_entities else "no"),
         ("backpropagation through the last K memory pushes (`compressor_bptt_pushes`)", c.compressor_bptt_pushes or "off"),
         ("auxiliary losses", _auxiliary_losses(c)),
         ("training history", history),
