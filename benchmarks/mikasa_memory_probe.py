@@ -63,6 +63,10 @@ def probe(policy, preprocessor, dataset: LeRobotDataset, frames: list[int], n_ep
     flags = cued_colour_column(meta.features[OBS_ENV_STATE]["names"])
     starts = list(meta.episodes["dataset_from_index"])[:n_episodes]
     lengths = list(meta.episodes["length"])[:n_episodes]
+    longest = max(int(length) for length in lengths)
+    too_late = [t for t in frames if t >= longest]
+    if too_late:
+        raise SystemExit(f"--frames {too_late} lie past every probed episode (the longest has {longest} frames).")
     first = [dataset.hf_dataset[int(start)][OBS_ENV_STATE] for start in starts]
     labels = torch.stack([torch.as_tensor(state)[flags].argmax() for state in first])  # (E,) cued colour
     model = policy.model
@@ -75,15 +79,16 @@ def probe(policy, preprocessor, dataset: LeRobotDataset, frames: list[int], n_ep
         for t in frames:
             keep = [i for i, length in enumerate(lengths) if t < int(length)]
             batch = preprocessor(default_collate([dataset[int(starts[i]) + t] for i in keep]))
-            working, episodic, info = policy.encode_history(batch)  # (E, L, D), (E, M, D)
-            episodic = model.normalize_memory(episodic)
-            condition = policy.condition_tokens(batch)[:, episodic.shape[1] :]  # (E, L, D)
-            pushed = info["memory_frames"]
+            inputs = policy.denoiser_inputs(batch)  # working (E, L, D), episodic (E, M, D)
+            working, episodic = inputs.working, inputs.episodic
+            condition = inputs.condition[:, episodic.shape[1] :]  # (E, L, D)
+            pushed = inputs.info["memory_frames"]
             for what, features in (("working", working), ("memory", episodic), ("condition", condition)):
                 rows.append({"frame": t, "what": what, "pushed": pushed, **_separation(features.flatten(1), labels[keep])})
             if model.object_read is not None:
-                env_state = batch[OBS_ENV_STATE][:, -1] if batch[OBS_ENV_STATE].dim() == 3 else batch[OBS_ENV_STATE]
-                weights = model.object_read.attention_weights(model.encoder.entity_state, env_state, working[:, -1], episodic)
+                weights = model.object_read.attention_weights(
+                    model.encoder.entity_state, inputs.env_state, working[:, -1], episodic
+                )  # (E, heads, cubes)
                 rows.append({"frame": t, "what": "memory's read of the cubes", **attention_on_cued(weights, labels[keep])})
     return rows
 
@@ -127,12 +132,12 @@ def _separation(features: torch.Tensor, labels: torch.Tensor) -> dict:
 
 def table(rows: list[dict]) -> str:
     lines = ["| frame t | what | frames pushed | accuracy | cue shift |", "|---|---|---|---|---|"]
-    reads = [row for row in rows if "weight" in row]
     for row in rows:
-        if row in reads:
+        if "weight" in row:  # the memory's read of the cubes: its own table below
             continue
         pushed = f"{row['pushed']:.1f}" if "pushed" in row else "-"
         lines.append(f"| {row['frame']} | {row['what']} | {pushed} | {row['accuracy']:.2f} | {row['cue_shift']:.3f} |")
+    reads = [row for row in rows if "weight" in row]
     if reads:
         lines += ["", "| frame t | memory's read: weight on the cued cube | cued cube is its argmax |", "|---|---|---|"]
         lines += [f"| {r['frame']} | {r['weight']:.3f} | {r['argmax']:.2f} |" for r in reads]

@@ -691,6 +691,8 @@ def test_mikasa_memory_probe_scores_how_the_memory_reads_the_cubes(tmp_path):
     reads = [r for r in json.loads((tmp_path / "probe" / "probe.json").read_text())["rows"] if "weight" in r]
     assert [r["frame"] for r in reads] == [1, 3]
     assert all(1 / 3 - 0.2 < r["weight"] <= 1 and 0 <= r["argmax"] <= 1 for r in reads)
+    with pytest.raises(SystemExit, match=r"--frames \[10\] lie past every probed episode \(the longest has 10"):
+        mikasa_memory_probe.main([*args[:4], "--frames", "3,10"])
     assert "| frame t | memory's read: weight on the cued cube | cued cube is its argmax |" in (
         (tmp_path / "probe" / "probe.md").read_text()
     )

@@ -126,20 +126,28 @@ def test_the_memory_query_reads_the_newest_frames_objects_and_trains_the_record_
     loss, _ = policy(history_batch(policy.config, episodes, torch.randint(5, 30, (4,))))
     loss.backward()
     assert model.object_read.from_memory.weight.grad.abs().sum() > 0
-    assert model.encoder.entity_state.entity[0].weight.grad.abs().sum() > 0
+    model.zero_grad()
+    model.condition(working, episodic, env).square().sum().backward()  # through the read only: working is a leaf
+    assert model.encoder.entity_state.entity[0].weight.grad.abs().sum() > 0  # the records it reads train too
     assert "keys, read again by the episodic memory |" in memory_card_section(policy.config)
 
 
-@pytest.mark.parametrize("n_obs", [1, 2])
-def test_inference_reads_the_objects_with_the_memory_training_computes(n_obs):
-    """select_action's condition tokens at frame t equal those of the training sample at t."""
+@pytest.mark.parametrize("n_obs, ptp", [(1, 1), (2, 2)])
+def test_inference_reads_the_objects_with_the_memory_training_computes(n_obs, ptp):
+    """What predict_action_chunk hands the denoiser at frame t (EMA weights, memory guidance, PTP samples) equals
+    the training sample's condition at t, with and without the memory."""
     torch.manual_seed(0)
     config = entity_config(
-        state_entity_memory_query=True, history_sampling="dense", memory_frame_choice="first", use_ema=False,
-        n_obs_steps=n_obs,
+        state_entity_memory_query=True, history_sampling="dense", memory_frame_choice="first", n_obs_steps=n_obs,
+        memory_guidance_scale=2.0, ptp_num_samples=ptp, num_inference_steps=2,
     )
     policy = VpwemPolicy(config).eval()
     policy.config.dataset_fps = 10
+    denoiser = policy.inference_model.denoiser
+    assert denoiser is not policy.model.denoiser  # the EMA copy
+    seen = []
+    encode = denoiser.encode_condition
+    denoiser.encode_condition = lambda working, episodic: seen.append(encode(working, episodic)) or seen[-1]
     length = 16
     episode = {
         "observation.state": torch.randn(1, length, STATE_DIM),
@@ -147,11 +155,13 @@ def test_inference_reads_the_objects_with_the_memory_training_computes(n_obs):
     }
     with torch.no_grad():
         for t in range(length):
-            policy.observe({key: value[:, t] for key, value in episode.items()})
-            memory = policy.memory_state
-            inference = policy.model.condition(memory.window, policy.episodic_memory, memory.env_state)
-            training = policy.condition_tokens(history_batch(policy.config, episode, torch.tensor([t])))
-            torch.testing.assert_close(training, inference, atol=1e-5, rtol=1e-4)
+            seen.clear()
+            policy.predict_action_chunk({key: value[:, t] for key, value in episode.items()})
+            inputs = policy.denoiser_inputs(history_batch(policy.config, episode, torch.tensor([t])))
+            without = policy.model.condition(inputs.working, torch.zeros_like(inputs.episodic), inputs.env_state)
+            assert len(seen) == 2  # with the memory, then without (guidance)
+            torch.testing.assert_close(seen[0], inputs.condition, atol=1e-5, rtol=1e-4)
+            torch.testing.assert_close(seen[1], without, atol=1e-5, rtol=1e-4)
 
 
 def test_a_memory_query_without_objects_or_memory_is_refused_with_the_fix():

@@ -102,7 +102,8 @@ class VpwemModel(nn.Module):
             if env_state is None:
                 raise ValueError(
                     "state_entity_memory_query reads the current frame's `observation.environment_state`, which "
-                    "this batch lacks: keep the key in the batch."
+                    "this batch lacks (with the embedding store the batch holds only what LeRobot delivers): keep "
+                    "the key in the batch."
                 )
             read = self.object_read(self.encoder.entity_state, env_state, working[:, -1], episodic)  # (B, D)
             working = torch.cat([working[:, :-1], working[:, -1:] + read[:, None]], dim=1)
@@ -162,6 +163,17 @@ class EncodedHistory:
     info: dict  # scalars to log
     recall: Tensor | None  # (B,) auxiliary recall error (memory_recall_weight > 0)
     reconstruction: Tensor | None = None  # (B,) observation reconstruction error (observation_reconstruction_weight > 0)
+
+
+@dataclass(frozen=True)
+class DenoiserInputs:
+    """A training batch's inputs to the denoiser, as :meth:`VpwemPolicy.denoiser_inputs` gives them."""
+
+    working: Tensor  # (B, L, D) working memory
+    episodic: Tensor | None  # (B, M, D) episodic memory as the denoiser reads it (after memory_norm)
+    env_state: Tensor | None  # (B, env_dim) the current frame's environment state, normalised
+    condition: Tensor  # (B, M + L, D) condition tokens
+    info: dict  # scalars to log
 
 
 @dataclass(frozen=True)
@@ -280,7 +292,7 @@ class VpwemPolicy(PreTrainedPolicy):
                 "trained with other architecture options than the config now gives (a config.json written before an "
                 "option existed takes today's default). Set the memory options to the values it was trained with, "
                 "e.g. `--policy.memory_fusion=none --policy.memory_gate=false "
-                f"--policy.observation_reconstruction_weight=0`. {error}"
+                f"--policy.observation_reconstruction_weight=0 --policy.state_entity_memory_query=false`. {error}"
             ) from error
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
@@ -380,12 +392,14 @@ class VpwemPolicy(PreTrainedPolicy):
         history = self._encode_history(data)
         return history.working, history.episodic, history.info
 
-    def condition_tokens(self, batch: dict[str, Tensor]) -> Tensor:
-        """The denoiser's condition tokens (B, M + L, D) of a LeRobot training batch, without memory dropout."""
+    def denoiser_inputs(self, batch: dict[str, Tensor]) -> DenoiserInputs:
+        """What the denoiser is given for a LeRobot training batch, without memory dropout (for probes)."""
         data = prepare_training_batch(batch, self.config, self.model.encoder.input_keys, check_finite=True)
         history = self._encode_history(data)
         episodic = self.model.normalize_memory(history.episodic)
-        return self.model.condition(history.working, episodic, data.current_frame(OBS_ENV_STATE))
+        env_state = data.current_frame(OBS_ENV_STATE)
+        condition = self.model.condition(history.working, episodic, env_state)
+        return DenoiserInputs(history.working, episodic, env_state, condition, history.info)
 
     def _compress(self, working: Tensor, memory_frames: Tensor, frames: MemoryFrames) -> EncodedHistory:
         """The histories with the episodic memory after a sample's pushes (B, K, D), and the recall error when
