@@ -257,11 +257,18 @@ VPWEM_RECIPE_ENTITIES_ONE_FRAME = Variant(
     entity_state=True,
 )
 # That row's encoder builds its query from the current frame, which on rc9 no longer shows the cue (0.24, H 0.30):
-# let the episodic memory query the newest frame's cubes (`state_entity_memory_query`), as the cue-visible
-# frame's own features do in the upper bound.
+# let the episodic memory query the newest frame's cubes, as the cue-visible frame's own features do in the upper
+# bound: a second read queried by the memory (`state_entity_memory_query=second_read`; its attention stayed
+# uniform, 0.11-0.14 on the cued cube, while the encoder's own cue-less heads settled on fixed cubes), or the
+# memory in the encoder's own query (`encoder`), so that no cue-less read of the cubes is left for the denoiser.
 VPWEM_RECIPE_MEMORY_QUERY = Variant(
     f"{VPWEM_RECIPE_ENTITIES_ONE_FRAME.name} + memory-queried cubes",
-    (*VPWEM_RECIPE_ENTITIES_ONE_FRAME.flags, "--policy.state_entity_memory_query=true"),
+    (*VPWEM_RECIPE_ENTITIES_ONE_FRAME.flags, "--policy.state_entity_memory_query=second_read"),
+    entity_state=True,
+)
+VPWEM_RECIPE_MEMORY_IN_QUERY = Variant(
+    f"{VPWEM_RECIPE_ENTITIES_ONE_FRAME.name} + memory in the cube query",
+    (*VPWEM_RECIPE_ENTITIES_ONE_FRAME.flags, "--policy.state_entity_memory_query=encoder"),
     entity_state=True,
 )
 # The same three changes on the headline row with the flat state MLP (any task): cheaper steps, and the upper
@@ -287,7 +294,7 @@ VARIANTS = {
             [
                 MEMORY_OFF_ENTITIES_SLOT_VALUES, MEMORY_OFF_ENTITIES, MEMORY_OFF_ENTITIES_FRAME_ACTIONS,
                 MEMORY_OFF_ENTITIES_ONE_FRAME_DECAY, MEMORY_OFF_ENTITIES_NO_DECAY, MEMORY_OFF_ENTITIES_ONE_FRAME,
-                VPWEM_RECIPE_ENTITIES_ONE_FRAME, VPWEM_RECIPE_MEMORY_QUERY,
+                VPWEM_RECIPE_ENTITIES_ONE_FRAME, VPWEM_RECIPE_MEMORY_QUERY, VPWEM_RECIPE_MEMORY_IN_QUERY,
             ]
             if task.state_entities
             else []

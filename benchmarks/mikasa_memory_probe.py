@@ -15,7 +15,7 @@ means over the mean norm), how well the cued colour can be read from
   ``condition_layers > 0`` or ``memory_fusion="mlp"`` the memory can rewrite them, otherwise they equal
   ``working`` up to a linear map.
 
-With ``state_entity_memory_query`` it also reports how the memory reads the cubes of the newest frame (the
+With ``state_entity_memory_query`` it also reports how the memory-queried read weighs the newest frame's cubes (the
 cube records are in colour order, so the cued colour is the cued cube): the best head's mean weight on the
 cued cube and how often that cube is its argmax (uniform: 1 / n_colours).
 
@@ -85,10 +85,8 @@ def probe(policy, preprocessor, dataset: LeRobotDataset, frames: list[int], n_ep
             pushed = inputs.info["memory_frames"]
             for what, features in (("working", working), ("memory", episodic), ("condition", condition)):
                 rows.append({"frame": t, "what": what, "pushed": pushed, **_separation(features.flatten(1), labels[keep])})
-            if model.object_read is not None:
-                weights = model.object_read.attention_weights(
-                    model.encoder.entity_state, inputs.env_state, working[:, -1], episodic
-                )  # (E, heads, cubes)
+            if model.memory_queries_objects:
+                weights = model.memory_read_weights(working[:, -1], episodic, inputs.newest)  # (E, heads, cubes)
                 rows.append({"frame": t, "what": "memory's read of the cubes", **attention_on_cued(weights, labels[keep])})
     return rows
 

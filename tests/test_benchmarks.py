@@ -437,6 +437,11 @@ def test_the_one_frame_rows_train_on_one_frame_and_one_action_without_weight_dec
     recipe = mikasa_memory.VPWEM_RECIPE_ENTITIES_ONE_FRAME
     entities = _parse_policy_flags(recipe.all_flags(mikasa_memory.BASE_FLAGS, task))
     assert (entities.state_entities, entities.state_entity_slots) == (9, "keys")
+    assert entities.state_entity_memory_query == "none"
+    for row, mode in ((mikasa_memory.VPWEM_RECIPE_MEMORY_QUERY, "second_read"),
+                      (mikasa_memory.VPWEM_RECIPE_MEMORY_IN_QUERY, "encoder")):
+        config = _parse_policy_flags(row.all_flags(mikasa_memory.BASE_FLAGS, task))
+        assert row in mikasa_memory.VARIANTS["rc9"] and (config.state_entity_memory_query, config.n_obs_steps) == (mode, 1)
 
 
 def test_the_success_plot_lays_out_the_memory_fix_rows_long_names(tmp_path):
@@ -679,10 +684,11 @@ def test_mikasa_memory_probe_reads_the_cue_from_the_demos(tmp_path):
     assert json.loads((tmp_path / "probe" / "probe.json").read_text())["replay_max_relative_difference"] < 1e-4
 
 
-def test_mikasa_memory_probe_scores_how_the_memory_reads_the_cubes(tmp_path):
+@pytest.mark.parametrize("mode", ["second_read", "encoder"])
+def test_mikasa_memory_probe_scores_how_the_memory_reads_the_cubes(tmp_path, mode):
     _mikasa_shaped_dataset(tmp_path / "data")
     _save_mikasa_shaped_policy(
-        tmp_path / "model", tmp_path / "data", state_entities=3, state_entity_size=4, state_entity_memory_query=True,
+        tmp_path / "model", tmp_path / "data", state_entities=3, state_entity_size=4, state_entity_memory_query=mode,
         history_sampling="dense", memory_frame_choice="first",
     )
     args = ["--policy-path", str(tmp_path / "model"), "--dataset", str(tmp_path / "data"), "--frames", "1,3",

@@ -96,26 +96,32 @@ def test_bad_entity_layouts_are_refused_with_the_fix():
         VpwemPolicy(tiny_config(state_entities=3, state_entity_size=4))  # no environment state at all
 
 
-def test_the_memory_query_reads_the_newest_frames_objects_and_trains_the_record_encoder():
+@pytest.mark.parametrize(
+    "mode, card", [("second_read", "keys, read again by the episodic memory |"),
+                   ("encoder", "keys, the episodic memory in the newest frame's query |")]
+)
+def test_the_memory_picks_which_of_the_newest_frames_objects_is_read(mode, card):
     torch.manual_seed(0)
-    policy = VpwemPolicy(entity_config(state_entity_memory_query=True, state_entity_slots="keys"))
+    policy = VpwemPolicy(entity_config(state_entity_memory_query=mode, state_entity_slots="keys"))
     model = policy.model
-    working, episodic, env = torch.randn(3, 2, 32), torch.randn(3, 2, 32), torch.randn(3, ENV_DIM)
-    base = model.condition(working, episodic, env)  # (B, M + L, D)
+    working, episodic = torch.randn(3, 2, 32), torch.randn(3, 2, 32)
+    newest = {"observation.state": torch.randn(3, STATE_DIM), "observation.environment_state": torch.randn(3, ENV_DIM)}
+    base = model.condition(working, episodic, newest)  # (B, M + L, D)
     assert base.shape == (3, 2 + 2, 32)
     other_memory = episodic.clone()
     other_memory[:, 0] += 2.0
-    weights = model.object_read.attention_weights(model.encoder.entity_state, env, working[:, -1], episodic)
-    moved = model.object_read.attention_weights(model.encoder.entity_state, env, working[:, -1], other_memory)
+    weights = model.memory_read_weights(working[:, -1], episodic, newest)
     assert weights.shape == (3, policy.config.state_entity_heads, OBJECTS)
     torch.testing.assert_close(weights.sum(-1), torch.ones(3, policy.config.state_entity_heads))
+    moved = model.memory_read_weights(working[:, -1], other_memory, newest)
     assert not torch.allclose(weights, moved, atol=1e-4)  # the memory decides which object is read
-    other_objects = env.clone()
-    other_objects[:, :RECORD] += 3.0
-    plain = model.denoiser.encode_condition(working, episodic)
+    other_objects = {**newest, "observation.environment_state": newest["observation.environment_state"].clone()}
+    other_objects["observation.environment_state"][:, :RECORD] += 3.0
     assert not torch.allclose(model.condition(working, episodic, other_objects), base, atol=1e-4)
-    assert not torch.allclose(plain, base, atol=1e-4)  # without the read the newest token differs
-    with pytest.raises(ValueError, match="keep the key in the batch"):
+    plain = model.denoiser.encode_condition(working, episodic)
+    torch.testing.assert_close(plain[:, :-1], base[:, :-1])  # the memory and older frames' tokens are untouched
+    assert not torch.allclose(plain[:, -1], base[:, -1], atol=1e-4)  # the newest frame's token is rebuilt
+    with pytest.raises(ValueError, match=r"whose \['observation.state', 'observation.environment_state'\] this batch"):
         model.condition(working, episodic, None)
 
     policy.config.dataset_fps = 10
@@ -125,20 +131,22 @@ def test_the_memory_query_reads_the_newest_frames_objects_and_trains_the_record_
     }
     loss, _ = policy(history_batch(policy.config, episodes, torch.randint(5, 30, (4,))))
     loss.backward()
-    assert model.object_read.from_memory.weight.grad.abs().sum() > 0
+    memory_weights = model.object_read.from_memory if mode == "second_read" else model.memory_to_query
+    assert memory_weights.weight.grad.abs().sum() > 0
     model.zero_grad()
-    model.condition(working, episodic, env).square().sum().backward()  # through the read only: working is a leaf
+    model.condition(working, episodic, newest).square().sum().backward()  # through the newest token only
     assert model.encoder.entity_state.entity[0].weight.grad.abs().sum() > 0  # the records it reads train too
-    assert "keys, read again by the episodic memory |" in memory_card_section(policy.config)
+    assert card in memory_card_section(policy.config)
 
 
+@pytest.mark.parametrize("mode", ["second_read", "encoder"])
 @pytest.mark.parametrize("n_obs, ptp", [(1, 1), (2, 2)])
-def test_inference_reads_the_objects_with_the_memory_training_computes(n_obs, ptp):
+def test_inference_reads_the_objects_with_the_memory_training_computes(mode, n_obs, ptp):
     """What predict_action_chunk hands the denoiser at frame t (EMA weights, memory guidance, PTP samples) equals
     the training sample's condition at t, with and without the memory."""
     torch.manual_seed(0)
     config = entity_config(
-        state_entity_memory_query=True, history_sampling="dense", memory_frame_choice="first", n_obs_steps=n_obs,
+        state_entity_memory_query=mode, history_sampling="dense", memory_frame_choice="first", n_obs_steps=n_obs,
         memory_guidance_scale=2.0, ptp_num_samples=ptp, num_inference_steps=2,
     )
     policy = VpwemPolicy(config).eval()
@@ -158,7 +166,7 @@ def test_inference_reads_the_objects_with_the_memory_training_computes(n_obs, pt
             seen.clear()
             policy.predict_action_chunk({key: value[:, t] for key, value in episode.items()})
             inputs = policy.denoiser_inputs(history_batch(policy.config, episode, torch.tensor([t])))
-            without = policy.model.condition(inputs.working, torch.zeros_like(inputs.episodic), inputs.env_state)
+            without = policy.model.condition(inputs.working, torch.zeros_like(inputs.episodic), inputs.newest)
             assert len(seen) == 2  # with the memory, then without (guidance)
             torch.testing.assert_close(seen[0], inputs.condition, atol=1e-5, rtol=1e-4)
             torch.testing.assert_close(seen[1], without, atol=1e-5, rtol=1e-4)
@@ -166,6 +174,8 @@ def test_inference_reads_the_objects_with_the_memory_training_computes(n_obs, pt
 
 def test_a_memory_query_without_objects_or_memory_is_refused_with_the_fix():
     with pytest.raises(ValueError, match="needs `state_entities`"):
-        tiny_config(state_entity_memory_query=True)
+        tiny_config(state_entity_memory_query="encoder")
     with pytest.raises(ValueError, match="use_episodic_memory=true"):
-        entity_config(state_entity_memory_query=True, use_episodic_memory=False)
+        entity_config(state_entity_memory_query="second_read", use_episodic_memory=False)
+    with pytest.raises(ValueError, match=r"`state_entity_memory_query` must be one of \('none', 'second_read', 'encoder'\)"):
+        entity_config(state_entity_memory_query="true")

@@ -52,11 +52,14 @@ class ObservationEncoder(nn.Module):
     def input_keys(self) -> list[str]:
         return [*self.image_keys, *self.low_dim_keys]
 
-    def forward(self, observation: dict[str, Tensor]) -> Tensor:
-        """observation: key -> (N, ...) for one frame per row (images (N, C, H, W), states (N, d)). Returns (N, D)."""
+    def forward(self, observation: dict[str, Tensor], entity_query_bias: Tensor | None = None) -> Tensor:
+        """observation: key -> (N, ...) for one frame per row (images (N, C, H, W), states (N, d));
+        entity_query_bias (N, D): added to the entity encoder's query. Returns (N, D)."""
         features = [camera(observation[key]) for key, camera in zip(self.image_keys, self.cameras, strict=True)]
         if self.entity_state is not None:
-            features.append(self.entity_state(observation.get(OBS_STATE), observation[OBS_ENV_STATE]))
+            features.append(
+                self.entity_state(observation.get(OBS_STATE), observation[OBS_ENV_STATE], entity_query_bias)
+            )
         elif self.low_dim_mlp is not None:
             features.append(self.low_dim_mlp(torch.cat([observation[key] for key in self.low_dim_keys], dim=-1)))
         return self.fuse(torch.cat(features, dim=-1))

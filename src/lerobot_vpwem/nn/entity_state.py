@@ -55,14 +55,17 @@ class EntityStateEncoder(nn.Module):
         self.attend = nn.MultiheadAttention(dim, heads, batch_first=True)
         self.feature_dim = 2 * dim
 
-    def forward(self, robot_state: Tensor | None, env_state: Tensor) -> Tensor:
-        """robot_state (N, robot_dim) or None, env_state (N, env_dim). Returns (N, 2 * dim)."""
-        query, attended, _ = self._read(robot_state, env_state, need_weights=False)
+    def forward(self, robot_state: Tensor | None, env_state: Tensor, query_bias: Tensor | None = None) -> Tensor:
+        """robot_state (N, robot_dim) or None, env_state (N, env_dim); query_bias (N, dim), added to the query (what
+        the episodic memory says, ``state_entity_memory_query="encoder"``). Returns (N, 2 * dim)."""
+        query, attended, _ = self._read(robot_state, env_state, query_bias, need_weights=False)
         return torch.cat([query, attended], dim=-1)
 
-    def attention_weights(self, robot_state: Tensor | None, env_state: Tensor) -> Tensor:
+    def attention_weights(
+        self, robot_state: Tensor | None, env_state: Tensor, query_bias: Tensor | None = None
+    ) -> Tensor:
         """How much each head reads each entity: (N, heads, E), rows sum to 1 (what the read-outs are judged by)."""
-        return self._read(robot_state, env_state, need_weights=True)[2]
+        return self._read(robot_state, env_state, query_bias, need_weights=True)[2]
 
     def objects(self, env_state: Tensor) -> tuple[Tensor, Tensor]:
         """The attention's keys and values over the objects of env_state (N, env_dim): (N, E, dim) each."""
@@ -71,13 +74,15 @@ class EntityStateEncoder(nn.Module):
         keys = content + self.slot
         return keys, keys if self.slot_in_values else content
 
-    def _read(self, robot_state: Tensor | None, env_state: Tensor, need_weights: bool) -> tuple:
+    def _read(self, robot_state: Tensor | None, env_state: Tensor, query_bias: Tensor | None, need_weights: bool) -> tuple:
         """(query (N, dim), attended (N, dim), per-head weights (N, heads, E) or None)."""
         keys, values = self.objects(env_state)
         context_inputs = [x for x in (robot_state, env_state[:, self.entities_dim :]) if x is not None]
         query = self.query.expand(len(env_state), -1)  # (N, dim)
         if self.context is not None:
             query = query + self.context(torch.cat(context_inputs, dim=-1))
+        if query_bias is not None:
+            query = query + query_bias
         attended, weights = self.attend(
             query[:, None], keys, values, need_weights=need_weights, average_attn_weights=False
         )  # (N, 1, dim), (N, heads, 1, E)
@@ -85,7 +90,8 @@ class EntityStateEncoder(nn.Module):
 
 
 class MemoryQueriedObjectRead(nn.Module):
-    """The newest frame's objects read once more, by a query that the episodic memory writes.
+    """The newest frame's objects read once more, by a query that the episodic memory writes
+    (``state_entity_memory_query="second_read"``).
 
     The entity encoder's query is built from the frame it encodes; on a memory task the selector (the cue
     colour) is no longer in that frame, so the encoder cannot pick the object, and the memory, which holds the
@@ -93,7 +99,9 @@ class MemoryQueriedObjectRead(nn.Module):
     tokens plus one of the frame's embedding, over the same object keys and values as the encoder's (its
     record MLP and slots, so what either read learns about the records serves both). The result is added to
     the newest working-memory token. Frames pushed into the memory are encoded without it, so the recurrence
-    and the embedding store are unchanged."""
+    and the embedding store are unchanged. On MIKASA RememberColor9 (one seed) its attention stayed uniform
+    while the encoder's own cue-less heads settled on fixed cubes: ``"encoder"`` puts the memory into that
+    query instead."""
 
     def __init__(self, dim: int, n_memory_tokens: int, heads: int):
         super().__init__()

@@ -25,6 +25,7 @@ GATE_FIRST_WRITES = ("blend", "full")
 MEMORY_FUSIONS = ("none", "mlp")
 NOISE_SCHEDULERS = ("DDPM", "DDIM")
 ENTITY_SLOT_MODES = ("keys", "keys_values")
+ENTITY_MEMORY_QUERY_MODES = ("none", "second_read", "encoder")
 # History that stock `lerobot-train` fetches per end-to-end sample when `max_history_frames` is None: it builds
 # the dataset's delta windows before the policy sees the dataset, so it cannot know the longest episode.
 DELTA_WINDOW_HISTORY = 128
@@ -125,10 +126,13 @@ class MemoryPolicyConfig(PreTrainedConfig):
     # 0.18 above; the attention settled on fixed slots), or the keys only ("keys": the values are the records'
     # encodings, so the loss's gradient on which object to read comes from the records, not the slots).
     state_entity_slots: str = "keys_values"
-    # The episodic memory reads the newest frame's objects once more (nn/entity_state.py's
-    # MemoryQueriedObjectRead): on a memory task the selector has left the frame, so the encoder's own query
-    # cannot pick the object. Needs `state_entities` and the episodic memory.
-    state_entity_memory_query: bool = False
+    # Let the episodic memory choose which of the newest frame's objects is read: on a memory task the selector
+    # has left the frame, so the encoder's own query cannot pick the object. "none"; "second_read": a second
+    # attention over the objects, queried by the memory, added to the newest working token
+    # (nn/entity_state.py's MemoryQueriedObjectRead); "encoder": a projection of the memory joins the entity
+    # encoder's own query when it encodes the newest frame (frames pushed into the memory are encoded without).
+    # Needs `state_entities` and the episodic memory.
+    state_entity_memory_query: str = "none"
 
     # --- Contextual memory compressor -------------------------------------------------------------
     use_episodic_memory: bool = True  # False: the plain transformer DP with the same denoiser
@@ -297,8 +301,9 @@ class MemoryPolicyConfig(PreTrainedConfig):
         if self.state_entities:
             _require_divides("state_entity_heads", self.state_entity_heads, self.dim_model)
         _choice("state_entity_slots", self.state_entity_slots, ENTITY_SLOT_MODES)
+        _choice("state_entity_memory_query", self.state_entity_memory_query, ENTITY_MEMORY_QUERY_MODES)
         _require(
-            not self.state_entity_memory_query or (self.state_entities > 0 and self.use_episodic_memory),
+            self.state_entity_memory_query == "none" or (self.state_entities > 0 and self.use_episodic_memory),
             "`state_entity_memory_query` lets the episodic memory read the objects of `observation.environment_state`: "
             "it needs `state_entities` / `state_entity_size` set and `use_episodic_memory=true`.",
         )

@@ -19,7 +19,7 @@ import torch.nn.functional as F  # noqa: N812
 from diffusers.schedulers.scheduling_ddim import DDIMScheduler
 from diffusers.schedulers.scheduling_ddpm import DDPMScheduler
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.utils.constants import OBS_ENV_STATE
+from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 from torch import Tensor, nn
 from torch.profiler import record_function  # labels for benchmarks/profile_step.py; no cost when not profiling
 
@@ -87,27 +87,53 @@ class VpwemModel(nn.Module):
         self.memory_norm = (
             nn.BatchNorm1d(config.dim_model) if config.memory_norm == "batch" and config.use_episodic_memory else nn.Identity()
         )
+        mode, dim = config.state_entity_memory_query, config.dim_model
         self.object_read = (
-            MemoryQueriedObjectRead(config.dim_model, config.n_memory_tokens, config.state_entity_heads)
-            if config.state_entity_memory_query
+            MemoryQueriedObjectRead(dim, config.n_memory_tokens, config.state_entity_heads)
+            if mode == "second_read"
             else None
         )
+        self.memory_to_query = nn.Linear(config.n_memory_tokens * dim, dim) if mode == "encoder" else None
         self.denoiser = self.make_denoiser(config)
 
-    def condition(self, working: Tensor, episodic: Tensor | None, env_state: Tensor | None) -> Tensor:
+    @property
+    def memory_queries_objects(self) -> bool:
+        """Whether the episodic memory chooses which objects of the newest frame are read."""
+        return self.object_read is not None or self.memory_to_query is not None
+
+    def condition(self, working: Tensor, episodic: Tensor | None, newest: dict[str, Tensor] | None) -> Tensor:
         """The denoiser's condition tokens (B, M + L, D) from working (B, L, D) and the episodic memory as the
-        denoiser reads it (B, M, D); with ``state_entity_memory_query`` the memory first reads the newest frame's
-        objects (env_state (B, env_dim), normalised) into the newest working token."""
-        if self.object_read is not None:
-            if env_state is None:
-                raise ValueError(
-                    "state_entity_memory_query reads the current frame's `observation.environment_state`, which "
-                    "this batch lacks (with the embedding store the batch holds only what LeRobot delivers): keep "
-                    "the key in the batch."
-                )
-            read = self.object_read(self.encoder.entity_state, env_state, working[:, -1], episodic)  # (B, D)
-            working = torch.cat([working[:, :-1], working[:, -1:] + read[:, None]], dim=1)
+        denoiser reads it (B, M, D). With ``state_entity_memory_query`` the newest working token is first rebuilt
+        with the memory choosing what the entity encoder reads from ``newest``, the newest frame's encoder inputs
+        (key -> (B, ...), normalised)."""
+        if self.memory_queries_objects:
+            newest_token = self.memory_conditioned_frame(working[:, -1], episodic, self._require_newest(newest))
+            working = torch.cat([working[:, :-1], newest_token[:, None]], dim=1)
         return self.denoiser.encode_condition(working, episodic)
+
+    def memory_conditioned_frame(self, frame: Tensor, episodic: Tensor, newest: dict[str, Tensor]) -> Tensor:
+        """(B, D) the newest frame's token when the memory (B, M, D) picks its objects; frame (B, D) is its
+        memory-free embedding."""
+        if self.object_read is not None:  # "second_read"
+            return frame + self.object_read(self.encoder.entity_state, newest[OBS_ENV_STATE], frame, episodic)
+        return self.encoder(newest, entity_query_bias=self.memory_to_query(episodic.flatten(1)))
+
+    def memory_read_weights(self, frame: Tensor, episodic: Tensor, newest: dict[str, Tensor]) -> Tensor:
+        """(B, heads, E) how the memory-queried read weighs the newest frame's objects (for probes)."""
+        newest = self._require_newest(newest)
+        if self.object_read is not None:
+            return self.object_read.attention_weights(self.encoder.entity_state, newest[OBS_ENV_STATE], frame, episodic)
+        bias = self.memory_to_query(episodic.flatten(1))
+        return self.encoder.entity_state.attention_weights(newest.get(OBS_STATE), newest[OBS_ENV_STATE], bias)
+
+    def _require_newest(self, newest: dict[str, Tensor] | None) -> dict[str, Tensor]:
+        missing = [key for key in self.encoder.input_keys if newest is None or key not in newest]
+        if missing:
+            raise ValueError(
+                f"state_entity_memory_query re-reads the current frame, whose {missing} this batch lacks (with the "
+                "embedding store the batch holds only what LeRobot delivers): keep those keys in the batch."
+            )
+        return newest
 
     def normalize_memory(self, episodic: Tensor | None) -> Tensor | None:
         """(B, M, D) episodic memory as the denoiser reads it (``memory_norm``)."""
@@ -171,7 +197,7 @@ class DenoiserInputs:
 
     working: Tensor  # (B, L, D) working memory
     episodic: Tensor | None  # (B, M, D) episodic memory as the denoiser reads it (after memory_norm)
-    env_state: Tensor | None  # (B, env_dim) the current frame's environment state, normalised
+    newest: dict[str, Tensor]  # key -> (B, ...) the current frame's encoder inputs, normalised (those the batch has)
     condition: Tensor  # (B, M + L, D) condition tokens
     info: dict  # scalars to log
 
@@ -190,7 +216,7 @@ class InferenceMemory:
     window: Tensor  # (B, L, D) working memory, oldest first
     compressor_state: CompressorState | None  # (B * phases) rows, row b * phases + p; None without episodic memory
     phases: int = 1
-    env_state: Tensor | None = None  # (B, env_dim) the newest frame's environment state (state_entity_memory_query)
+    newest: dict[str, Tensor] | None = None  # key -> (B, ...) the newest frame's inputs (state_entity_memory_query)
 
     @property
     def episodic(self) -> Tensor | None:
@@ -292,7 +318,7 @@ class VpwemPolicy(PreTrainedPolicy):
                 "trained with other architecture options than the config now gives (a config.json written before an "
                 "option existed takes today's default). Set the memory options to the values it was trained with, "
                 "e.g. `--policy.memory_fusion=none --policy.memory_gate=false "
-                f"--policy.observation_reconstruction_weight=0 --policy.state_entity_memory_query=false`. {error}"
+                f"--policy.observation_reconstruction_weight=0 --policy.state_entity_memory_query=none`. {error}"
             ) from error
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
@@ -379,7 +405,7 @@ class VpwemPolicy(PreTrainedPolicy):
     def _denoising_loss(self, data: TrainingBatch, history: EncodedHistory) -> tuple[Tensor, Tensor]:
         """Padding-masked diffusion loss per sample (B,) and over the batch (a scalar)."""
         episodic = self._drop_memory(self.model.normalize_memory(history.episodic))
-        condition = self.model.condition(history.working, episodic, data.current_frame(OBS_ENV_STATE))
+        condition = self.model.condition(history.working, episodic, self._newest_frame(data))
         loss = self._diffusion_loss(data.action, condition)  # (B, T_a, A)
         weight = self._loss_weight(data, loss)
         per_sample = (loss * weight).sum(dim=(1, 2)) / weight.sum(dim=(1, 2)).clamp(min=1)
@@ -397,9 +423,16 @@ class VpwemPolicy(PreTrainedPolicy):
         data = prepare_training_batch(batch, self.config, self.model.encoder.input_keys, check_finite=True)
         history = self._encode_history(data)
         episodic = self.model.normalize_memory(history.episodic)
-        env_state = data.current_frame(OBS_ENV_STATE)
-        condition = self.model.condition(history.working, episodic, env_state)
-        return DenoiserInputs(history.working, episodic, env_state, condition, history.info)
+        newest = self._newest_frame(data)
+        condition = self.model.condition(history.working, episodic, newest)
+        return DenoiserInputs(history.working, episodic, newest, condition, history.info)
+
+    def _newest_frame(self, data: TrainingBatch) -> dict[str, Tensor] | None:
+        """The current frame's encoder inputs (key -> (B, ...)) when the memory re-reads it, else None."""
+        if not self.model.memory_queries_objects:
+            return None
+        frames = {key: data.current_frame(key) for key in self.model.encoder.input_keys}
+        return {key: value for key, value in frames.items() if value is not None}
 
     def _compress(self, working: Tensor, memory_frames: Tensor, frames: MemoryFrames) -> EncodedHistory:
         """The histories with the episodic memory after a sample's pushes (B, K, D), and the recall error when
@@ -627,7 +660,7 @@ class VpwemPolicy(PreTrainedPolicy):
         model = self.inference_model
         frame = prepare_frame_batch(batch, self.config, model.encoder.input_keys)
         embedding = model.encoder(frame)  # (B, D)
-        env_state = frame[OBS_ENV_STATE] if model.object_read is not None else None
+        newest = frame if model.memory_queries_objects else None
         batch_size, n_obs = embedding.shape[0], self.config.n_obs_steps
         memory = self._memory
         if memory is not None and self._past_the_longest_training_episode(memory.step + 1):
@@ -640,7 +673,7 @@ class VpwemPolicy(PreTrainedPolicy):
                 window=embedding[:, None].expand(-1, n_obs, -1).clone(),
                 compressor_state=state,
                 phases=phases,
-                env_state=env_state,
+                newest=newest,
             )
             return
         if memory.window.shape[0] != batch_size:
@@ -661,7 +694,7 @@ class VpwemPolicy(PreTrainedPolicy):
                 pushed = model.compressor.push(state.rows(index), leaving, out_frame, push)
                 state = state.with_rows(index, pushed)
         window = torch.cat([memory.window[:, 1:], embedding[:, None]], dim=1)
-        self._memory = InferenceMemory(step=step, window=window, compressor_state=state, phases=phases, env_state=env_state)
+        self._memory = InferenceMemory(step=step, window=window, compressor_state=state, phases=phases, newest=newest)
 
     def _past_the_longest_training_episode(self, step: Tensor) -> bool:
         """step (B,): the new frame's episode index per row (read back only while ``on_long_episode`` still has
@@ -694,11 +727,11 @@ class VpwemPolicy(PreTrainedPolicy):
         """Reverse diffusion for every row of the current memory, ``n_samples`` chunks per row (row-major)."""
         model, memory = self.inference_model, self._memory
         episodic = self.episodic_memory
-        condition = model.condition(memory.window, episodic, memory.env_state).repeat_interleave(n_samples, dim=0)
+        condition = model.condition(memory.window, episodic, memory.newest).repeat_interleave(n_samples, dim=0)
         batch_size = condition.shape[0]
         guidance = self.config.memory_guidance_scale
         if guidance != 1.0:  # rows [with memory; without], the latter zeroed as memory dropout zeroes it
-            without = model.condition(memory.window, torch.zeros_like(episodic), memory.env_state)
+            without = model.condition(memory.window, torch.zeros_like(episodic), memory.newest)
             condition = torch.cat([condition, without.repeat_interleave(n_samples, dim=0)])  # (2 B n, M + L, D)
         sample = torch.randn(
             batch_size, self.config.n_action_tokens, self.config.action_feature.shape[0],
@@ -714,6 +747,13 @@ class VpwemPolicy(PreTrainedPolicy):
                 prediction = without_memory + guidance * (with_memory - without_memory)
             sample = self.noise_scheduler.step(prediction, step, sample).prev_sample
         return sample
+
+
+MEMORY_QUERY_CARD = {
+    "none": "",
+    "second_read": ", read again by the episodic memory",
+    "encoder": ", the episodic memory in the newest frame's query",
+}
 
 
 def memory_card_section(config: VpwemConfig) -> str:
@@ -736,7 +776,7 @@ def memory_card_section(config: VpwemConfig) -> str:
         ("environment state read as objects (`state_entities` x `state_entity_size`)",
          f"{c.state_entities} x {c.state_entity_size}, slot embedding in the attention's "
          f"{'keys and values' if c.state_entity_slots == 'keys_values' else 'keys'}"
-         f"{', read again by the episodic memory' if c.state_entity_memory_query else ''}" if c.state_entities else "no"),
+         f"{MEMORY_QUERY_CARD[c.state_entity_memory_query]}" if c.state_entities else "no"),
         ("backpropagation through the last K memory pushes (`compressor_bptt_pushes`)", c.compressor_bptt_pushes or "off"),
         ("auxiliary losses", _auxiliary_losses(c)),
         ("training history", history),
