@@ -15,9 +15,10 @@ means over the mean norm), how well the cued colour can be read from
   ``condition_layers > 0`` or ``memory_fusion="mlp"`` the memory can rewrite them, otherwise they equal
   ``working`` up to a linear map.
 
-With ``state_entity_memory_query`` it also reports how the memory-queried read weighs the newest frame's cubes (the
-cube records are in colour order, so the cued colour is the cued cube): the best head's mean weight on the
-cued cube and how often that cube is its argmax (uniform: 1 / n_colours).
+With ``state_entities`` it also reports how the entity encoder's own read (and, with ``state_entity_memory_query``,
+the memory-queried read) weighs the newest frame's cubes (the cube records are in colour order, so the cued
+colour is the cued cube): the best head's mean weight on the cued cube, how often that cube is its argmax
+(uniform: 1 / n_colours) and the heaviest weight, mean over heads (near 1: the heads read single cubes).
 
 ``--frame-loss-episodes N`` also measures the diffusion loss at every episode frame t on the last N demos
 (``noise_draws`` draws of noise and diffusion step per sample, seeded by t, so two checkpoints of one dataset
@@ -44,7 +45,7 @@ import torch
 from checkpoints import load_policy
 from lerobot_cli import command_line
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from lerobot.utils.constants import OBS_ENV_STATE
+from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 from memory_probe import separation, write_probe
 from memory_replay import replay_gap, training_samples, use_inference_weights
 from torch.utils.data import default_collate
@@ -85,9 +86,16 @@ def probe(policy, preprocessor, dataset: LeRobotDataset, frames: list[int], n_ep
             pushed = inputs.info["memory_frames"]
             for what, features in (("working", working), ("memory", episodic), ("condition", condition)):
                 rows.append({"frame": t, "what": what, "pushed": pushed, **_separation(features.flatten(1), labels[keep])})
+            reads = {}
+            if model.encoder.entity_state is not None:
+                newest = inputs.newest
+                reads["the encoder's read (no memory)"] = model.encoder.entity_state.attention_weights(
+                    newest.get(OBS_STATE), newest[OBS_ENV_STATE]
+                )
             if model.memory_queries_objects:
-                weights = model.memory_read_weights(working[:, -1], episodic, inputs.newest)  # (E, heads, cubes)
-                rows.append({"frame": t, "what": "memory's read of the cubes", **attention_on_cued(weights, labels[keep])})
+                reads["the memory-queried read"] = model.memory_read_weights(working[:, -1], episodic, inputs.newest)
+            for what, weights in reads.items():  # (E, heads, cubes)
+                rows.append({"frame": t, "what": what, **attention_on_cued(weights, labels[keep])})
     return rows
 
 
@@ -97,7 +105,8 @@ def attention_on_cued(weights: torch.Tensor, cued: torch.Tensor) -> dict:
     on_cued = weights[torch.arange(len(cued)), :, cued]  # (F, heads)
     best = int(on_cued.mean(0).argmax())
     argmax = (weights[:, best].argmax(-1) == cued).float().mean()
-    return {"head": best, "weight": float(on_cued[:, best].mean()), "argmax": float(argmax)}
+    peak = weights.max(-1).values.mean()  # 1: every head reads one cube alone, 1 / cubes: uniform
+    return {"head": best, "weight": float(on_cued[:, best].mean()), "argmax": float(argmax), "peak": float(peak)}
 
 
 def frame_loss(policy, preprocessor, dataset: LeRobotDataset, n_episodes: int, noise_draws: int) -> list[dict]:
@@ -137,8 +146,15 @@ def table(rows: list[dict]) -> str:
         lines.append(f"| {row['frame']} | {row['what']} | {pushed} | {row['accuracy']:.2f} | {row['cue_shift']:.3f} |")
     reads = [row for row in rows if "weight" in row]
     if reads:
-        lines += ["", "| frame t | memory's read: weight on the cued cube | cued cube is its argmax |", "|---|---|---|"]
-        lines += [f"| {r['frame']} | {r['weight']:.3f} | {r['argmax']:.2f} |" for r in reads]
+        lines += [
+            "",
+            "| frame t | read of the newest frame's cubes | best head's weight on the cued cube | cued cube is its "
+            "argmax | heaviest weight, mean over heads |",
+            "|---|---|---|---|---|",
+        ]
+        lines += [
+            f"| {r['frame']} | {r['what']} | {r['weight']:.3f} | {r['argmax']:.2f} | {r['peak']:.2f} |" for r in reads
+        ]
     return "\n".join(lines)
 
 

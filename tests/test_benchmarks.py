@@ -695,13 +695,21 @@ def test_mikasa_memory_probe_scores_how_the_memory_reads_the_cubes(tmp_path, mod
             "--replay", "0", "--out", str(tmp_path / "probe")]
     assert mikasa_memory_probe.main(args) == 0
     reads = [r for r in json.loads((tmp_path / "probe" / "probe.json").read_text())["rows"] if "weight" in r]
-    assert [r["frame"] for r in reads] == [1, 3]
-    assert all(1 / 3 - 0.2 < r["weight"] <= 1 and 0 <= r["argmax"] <= 1 for r in reads)
+    assert [(r["frame"], r["what"]) for r in reads] == [
+        (t, what) for t in (1, 3) for what in ("the encoder's read (no memory)", "the memory-queried read")
+    ]
+    assert all(1 / 3 - 0.2 < r["weight"] <= 1 and 0 <= r["argmax"] <= 1 and 1 / 3 - 1e-6 <= r["peak"] <= 1 for r in reads)
     with pytest.raises(SystemExit, match=r"--frames \[10\] lie past every probed episode \(the longest has 10"):
         mikasa_memory_probe.main([*args[:4], "--frames", "3,10"])
-    assert "| frame t | memory's read: weight on the cued cube | cued cube is its argmax |" in (
-        (tmp_path / "probe" / "probe.md").read_text()
-    )
+    assert "| 3 | the memory-queried read |" in (tmp_path / "probe" / "probe.md").read_text()
+
+
+def test_the_cued_cube_score_names_the_head_that_reads_it_and_how_peaked_the_heads_are():
+    weights = torch.tensor([[[0.1, 0.8, 0.1], [1.0, 0.0, 0.0]], [[0.6, 0.2, 0.2], [0.3, 0.0, 0.7]]])  # (F=2, H=2, 3)
+    score = mikasa_memory_probe.attention_on_cued(weights, torch.tensor([1, 1]))
+    assert score["head"] == 0 and score["weight"] == pytest.approx(0.5) and score["argmax"] == pytest.approx(0.5)
+    assert score["peak"] == pytest.approx((0.8 + 1.0 + 0.6 + 0.7) / 4)
+    assert mikasa_memory_probe.attention_on_cued(weights, torch.tensor([0, 0]))["head"] == 1  # 0.65 against 0.35
 
 
 @pytest.mark.parametrize(

@@ -427,10 +427,8 @@ class VpwemPolicy(PreTrainedPolicy):
         condition = self.model.condition(history.working, episodic, newest)
         return DenoiserInputs(history.working, episodic, newest, condition, history.info)
 
-    def _newest_frame(self, data: TrainingBatch) -> dict[str, Tensor] | None:
-        """The current frame's encoder inputs (key -> (B, ...)) when the memory re-reads it, else None."""
-        if not self.model.memory_queries_objects:
-            return None
+    def _newest_frame(self, data: TrainingBatch) -> dict[str, Tensor]:
+        """The current frame's encoder inputs (key -> (B, ...)) that the batch holds."""
         frames = {key: data.current_frame(key) for key in self.model.encoder.input_keys}
         return {key: value for key, value in frames.items() if value is not None}
 
