@@ -258,18 +258,17 @@ VPWEM_RECIPE_ENTITIES_ONE_FRAME = Variant(
 )
 # That row's encoder builds its query from the current frame, which on rc9 no longer shows the cue (0.24, H 0.30):
 # let the episodic memory query the newest frame's cubes, as the cue-visible frame's own features do in the upper
-# bound: a second read queried by the memory (`state_entity_memory_query=second_read`; its attention stayed
+# bound: a second read queried by the memory (`state_entity_memory_query=second_read`, 0.18; its attention stayed
 # uniform, 0.11-0.14 on the cued cube, while the encoder's own cue-less heads settled on fixed cubes), or the
-# memory in the encoder's own query (`encoder`), so that no cue-less read of the cubes is left for the denoiser.
-VPWEM_RECIPE_MEMORY_QUERY = Variant(
-    f"{VPWEM_RECIPE_ENTITIES_ONE_FRAME.name} + memory-queried cubes",
-    (*VPWEM_RECIPE_ENTITIES_ONE_FRAME.flags, "--policy.state_entity_memory_query=second_read"),
-    entity_state=True,
-)
-VPWEM_RECIPE_MEMORY_IN_QUERY = Variant(
-    f"{VPWEM_RECIPE_ENTITIES_ONE_FRAME.name} + memory in the cube query",
-    (*VPWEM_RECIPE_ENTITIES_ONE_FRAME.flags, "--policy.state_entity_memory_query=encoder"),
-    entity_state=True,
+# memory in the encoder's own query (`encoder`, 0.62, seed 1), so that no cue-less read of the cubes is left for
+# the denoiser.
+VPWEM_RECIPE_MEMORY_QUERY, VPWEM_RECIPE_MEMORY_IN_QUERY = (
+    Variant(
+        f"{VPWEM_RECIPE_ENTITIES_ONE_FRAME.name} + {what}",
+        (*VPWEM_RECIPE_ENTITIES_ONE_FRAME.flags, f"--policy.state_entity_memory_query={mode}"),
+        entity_state=True,
+    )
+    for what, mode in (("memory-queried cubes", "second_read"), ("memory in the cube query", "encoder"))
 )
 # The same three changes on the headline row with the flat state MLP (any task): cheaper steps, and the upper
 # bound's flat MLP gained from them too (0.34 -> 0.46 on rc9_cue_visible).
