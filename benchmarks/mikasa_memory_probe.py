@@ -140,7 +140,7 @@ def _separation(features: torch.Tensor, labels: torch.Tensor) -> dict:
 def table(rows: list[dict]) -> str:
     lines = ["| frame t | what | frames pushed | accuracy | cue shift |", "|---|---|---|---|---|"]
     for row in rows:
-        if "weight" in row:  # the memory's read of the cubes: its own table below
+        if "weight" in row:  # a read of the cubes (the encoder's or the memory's): their own table below
             continue
         pushed = f"{row['pushed']:.1f}" if "pushed" in row else "-"
         lines.append(f"| {row['frame']} | {row['what']} | {pushed} | {row['accuracy']:.2f} | {row['cue_shift']:.3f} |")
