@@ -22,7 +22,7 @@ denoiser by the memory and ``--noise-scheduler-type`` / ``--num-inference-steps`
 checkpoint can be compared both ways. Each episode also records when the cubes appeared and whether the arm was
 at rest at the end (an arm that ran out of time or one that settled off target), where the end-effector
 and the cubes were at the end, and the ``shortfall``: how far short of the cued cube the arm stopped along
-its way there (negative: it overshot).
+its way there (negative: it overshot); the table averages the short and the overshooting episodes apart.
 
     python benchmarks/mikasa_outcomes.py --policy-path outputs/.../pretrained_model --task stock_cue_visible
 
@@ -138,26 +138,38 @@ def summarise(episodes: list[dict]) -> dict:
             name: {heading: headings[name, heading] / len(episodes) for heading in HEADINGS} for name in OUTCOMES
         },
         "moved_before_cubes_appeared": sum(e["moved_before_cubes_appeared"] for e in episodes) / len(episodes),
-        "mean_shortfall": {name: _mean([e["shortfall"] for e in episodes if e["outcome"] == name]) for name in OUTCOMES},
+        # Short and past apart: a mean over both signs would let a 7 cm undershoot cancel a 7 cm overshoot.
+        "mean_stopped_short": {name: _mean(_shortfalls(episodes, name, short=True)) for name in OUTCOMES},
+        "mean_overshoot": {name: _mean(_shortfalls(episodes, name, short=False)) for name in OUTCOMES},
     }
 
 
-def _mean(values: list[float | None]) -> float | None:
-    values = [v for v in values if v is not None]
+def _shortfalls(episodes: list[dict], name: str, short: bool) -> list[float]:
+    """The distances (metres, >= 0) by which the episodes ending as ``name`` stopped short of the cued cube
+    (``short``) or overshot it."""
+    values = [e["shortfall"] for e in episodes if e["outcome"] == name and e["shortfall"] is not None]
+    return [v for v in values if v >= 0] if short else [-v for v in values if v < 0]
+
+
+def _mean(values: list[float]) -> float | None:
     return round(float(np.mean(values)), 4) if values else None
 
 
 def table(summary: dict) -> str:
     """One row per outcome; the heading columns split its fraction by the cube the arm first headed for."""
     lines = ["| outcome | fraction of episodes | " + " | ".join(f"first headed for: {h}" for h in HEADINGS)
-             + " | mean shortfall (cm) |", "|---|---|" + "---|" * (len(HEADINGS) + 1)]
+             + " | mean stopped short by (cm) | mean overshot by (cm) |", "|---|---|" + "---|" * (len(HEADINGS) + 2)]
     for name, rate in summary["rates"].items():
         split = " | ".join(f"{summary['first_heading'][name][h]:.2f}" for h in HEADINGS)
-        short = summary["mean_shortfall"][name]
-        lines.append(f"| {name} | {rate:.2f} | {split} | {'' if short is None else f'{100 * short:.1f}'} |")
+        short, past = (summary[key][name] for key in ("mean_stopped_short", "mean_overshoot"))
+        lines.append(f"| {name} | {rate:.2f} | {split} | {_centimetres(short)} | {_centimetres(past)} |")
     lines.append(f"| (moved before the cubes appeared) | {summary['moved_before_cubes_appeared']:.2f} |"
-                 + " |" * (len(HEADINGS) + 1))
+                 + " |" * (len(HEADINGS) + 2))
     return "\n".join(lines) + f"\n\n{summary['episodes']} episodes\n"
+
+
+def _centimetres(metres: float | None) -> str:
+    return "" if metres is None else f"{100 * metres:.1f}"
 
 
 def main(argv: list[str] | None = None) -> int:
