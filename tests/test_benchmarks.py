@@ -937,7 +937,6 @@ def test_shortfall_is_the_distance_left_along_the_way_to_the_cube():
     assert mikasa_outcomes.shortfall(start, np.array([0.04, 0.3, 0.05]), cube) == pytest.approx(0.0)  # beside it
 
 
-
 def test_outcome_summary_averages_stopping_short_and_overshooting_apart():
     base = {"moved_before_cubes_appeared": False, "first_heading": "cued cube"}
     episodes = [{**base, "outcome": "stopped short", "shortfall": value} for value in (0.072, -0.070, 0.03, None)]
@@ -947,6 +946,7 @@ def test_outcome_summary_averages_stopping_short_and_overshooting_apart():
     assert summary["mean_overshoot"]["success"] is None and summary["mean_stopped_short"]["moving at the end"] is None
     row = next(line for line in mikasa_outcomes.table(summary).splitlines() if line.startswith("| stopped short |"))
     assert row.endswith("| 5.1 | 7.0 |")
+
 
 @pytest.mark.skipif(mikasa_skip_reason() is not None, reason=str(mikasa_skip_reason()))
 def test_mikasa_outcomes_rolls_a_saved_checkpoint_and_overrides_its_inference_settings(tmp_path):
