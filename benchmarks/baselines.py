@@ -12,8 +12,8 @@ all rows but LeRobot diffusion, which needs an image or ``observation.environmen
 
 On ``gap30`` the table is the MIKASA benchmark's (``mikasa_memory.py``) extended: the same task, data, flags and
 trainer, and the same default ``--out``, so the runs both record are trained once. Its DP at L = 2 is the MIKASA
-row ``DP (memory off)``, and it adds the MIKASA headline row (DP-VPWEM with the memory fixes) next to the paper's
-recipe (``DP-VPWEM``).
+row ``DP (memory off)``, and it adds two MIKASA rows next to the paper's recipe (``DP-VPWEM``): the defaults +
+recall, and the headline row (the cubes read as objects, the memory in their query).
 
     python benchmarks/baselines.py --tasks gap30 --steps 12000    # the MIKASA gap30 budget, all rows, 3 seeds
     python benchmarks/baselines.py --tasks reacher --variants "DP-VPWEM,DP (L=2)"
@@ -62,12 +62,14 @@ ROWS = [
 ]
 # LeRobot's diffusion needs an image or `observation.environment_state`; the Reacher task has only a state.
 ROWS_WITHOUT_DIFFUSION = [row for row in ROWS if row.policy_type != "diffusion"]
-# gap30: DP at L = 2 is the MIKASA benchmark's memory-off row (the same flags: L = 2 is the default), and the
-# MIKASA headline recipe joins the paper's DP-VPWEM.
+# gap30: DP at L = 2 is the MIKASA benchmark's memory-off row (the same flags: L = 2 is the default), and two
+# MIKASA rows join the paper's DP-VPWEM: the defaults + recall, and the headline (the cubes read as objects, the
+# memory in their query).
 DP_VPWEM = next(row for row in ROWS if row.name == "DP-VPWEM")
 GAP30_ROWS = [
     *(mikasa_memory.MEMORY_OFF if row.name == "DP (L=2)" else row for row in ROWS[: ROWS.index(DP_VPWEM) + 1]),
     mikasa_memory.VPWEM_ENCODER_GRAD_GATE_RECON,
+    mikasa_memory.VPWEM_RECIPE_MEMORY_IN_QUERY,
     *ROWS[ROWS.index(DP_VPWEM) + 1 :],
 ]
 VARIANTS = {"gap30": GAP30_ROWS, "reacher": ROWS_WITHOUT_DIFFUSION}

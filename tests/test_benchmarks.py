@@ -307,7 +307,8 @@ def test_gap30_baselines_reuse_the_mikasa_benchmarks_runs():
     mikasa_rows = {v.name: v for v in mikasa_memory.VARIANTS["gap30"]}
     shared = [v for v in baselines.VARIANTS["gap30"] if v.name in mikasa_rows]
     assert {v.name for v in shared} >= {
-        "DP (memory off)", "DP-VPWEM", mikasa_memory.VPWEM_ENCODER_GRAD_GATE_RECON.name
+        "DP (memory off)", "DP-VPWEM", mikasa_memory.VPWEM_ENCODER_GRAD_GATE_RECON.name,
+        mikasa_memory.VPWEM_RECIPE_MEMORY_IN_QUERY.name,
     }
     for row in shared:
         mikasa_row = mikasa_rows[row.name]
