@@ -18,7 +18,8 @@ means over the mean norm), how well the cued colour can be read from
 With ``state_entities`` it also reports how the entity encoder's own read (and, with ``state_entity_memory_query``,
 the memory-queried read) weighs the newest frame's cubes (the cube records are in colour order, so the cued
 colour is the cued cube): the best head's mean weight on the cued cube, how often that cube is its argmax
-(uniform: 1 / n_colours) and the heaviest weight, mean over heads (near 1: the heads read single cubes).
+(uniform: 1 / n_colours), the heaviest weight, mean over heads (near 1: the heads read single cubes), and the cued
+colours whose cube no head picks in at least half of their frames (heads may split the colours between them).
 
 ``--frame-loss-episodes N`` also measures the diffusion loss at every episode frame t on the last N demos
 (``noise_draws`` draws of noise and diffusion step per sample, seeded by t, so two checkpoints of one dataset
@@ -101,12 +102,18 @@ def probe(policy, preprocessor, dataset: LeRobotDataset, frames: list[int], n_ep
 
 def attention_on_cued(weights: torch.Tensor, cued: torch.Tensor) -> dict:
     """weights (F, heads, cubes) over frames whose cued cube is cued (F,): the best head (the one that reads the
-    cued cube most), its mean weight on the cued cube and how often that cube is its argmax."""
+    cued cube most), its mean weight on the cued cube and how often that cube is its argmax; and the cued colours
+    that no head picks (its argmax) in at least half of their frames. Heads can split the colours between them, so
+    a best head that picks the cued cube half of the time may leave no colour unread, or two colours to none."""
     on_cued = weights[torch.arange(len(cued)), :, cued]  # (F, heads)
     best = int(on_cued.mean(0).argmax())
-    argmax = (weights[:, best].argmax(-1) == cued).float().mean()
+    picked = weights.argmax(-1) == cued[:, None]  # (F, heads)
     peak = weights.max(-1).values.mean()  # 1: every head reads one cube alone, 1 / cubes: uniform
-    return {"head": best, "weight": float(on_cued[:, best].mean()), "argmax": float(argmax), "peak": float(peak)}
+    unread = [int(c) for c in cued.unique() if picked[cued == c].float().mean(0).max() < 0.5]
+    return {
+        "head": best, "weight": float(on_cued[:, best].mean()), "argmax": float(picked[:, best].float().mean()),
+        "peak": float(peak), "unread_colours": unread,
+    }
 
 
 def frame_loss(policy, preprocessor, dataset: LeRobotDataset, n_episodes: int, noise_draws: int) -> list[dict]:
@@ -149,11 +156,13 @@ def table(rows: list[dict]) -> str:
         lines += [
             "",
             "| frame t | read of the newest frame's cubes | best head's weight on the cued cube | cued cube is its "
-            "argmax | heaviest weight, mean over heads |",
-            "|---|---|---|---|---|",
+            "argmax | heaviest weight, mean over heads | cued colours no head picks |",
+            "|---|---|---|---|---|---|",
         ]
         lines += [
-            f"| {r['frame']} | {r['what']} | {r['weight']:.3f} | {r['argmax']:.2f} | {r['peak']:.2f} |" for r in reads
+            f"| {r['frame']} | {r['what']} | {r['weight']:.3f} | {r['argmax']:.2f} | {r['peak']:.2f} | "
+            f"{', '.join(map(str, r['unread_colours'])) or 'none'} |"
+            for r in reads
         ]
     return "\n".join(lines)
 

@@ -711,6 +711,19 @@ def test_the_cued_cube_score_names_the_head_that_reads_it_and_how_peaked_the_hea
     assert score["head"] == 0 and score["weight"] == pytest.approx(0.5) and score["argmax"] == pytest.approx(0.5)
     assert score["peak"] == pytest.approx((0.8 + 1.0 + 0.6 + 0.7) / 4)
     assert mikasa_memory_probe.attention_on_cued(weights, torch.tensor([0, 0]))["head"] == 1  # 0.65 against 0.35
+    assert score["unread_colours"] == []  # head 0 picks cube 1 in one of its two frames: half
+
+
+def test_the_cued_cube_score_names_the_colours_that_no_head_picks():
+    """Two heads that split the colours read every colour between them, though neither does alone; a colour whose
+    cube no head picks in most of its frames is named."""
+    one_hot = torch.eye(3)
+    cued = torch.tensor([0, 0, 1, 1, 2, 2])
+    split = torch.stack([one_hot[[0, 0, 1, 1, 0, 0]], one_hot[[1, 1, 0, 0, 0, 0]]], dim=1)  # (F=6, H=2, 3)
+    assert mikasa_memory_probe.attention_on_cued(split, cued)["unread_colours"] == [2]
+    split[4:, 1] = one_hot[2]
+    score = mikasa_memory_probe.attention_on_cued(split, cued)
+    assert score["unread_colours"] == [] and score["argmax"] == pytest.approx(2 / 3)
 
 
 @pytest.mark.parametrize(
