@@ -141,7 +141,23 @@ def summarise(episodes: list[dict]) -> dict:
         # Short and past apart: a mean over both signs would let a 7 cm undershoot cancel a 7 cm overshoot.
         "mean_stopped_short": {name: _mean(_shortfalls(episodes, name, short=True)) for name in OUTCOMES},
         "mean_overshoot": {name: _mean(_shortfalls(episodes, name, short=False)) for name in OUTCOMES},
+        "by_cued_cube": by_cued_cube(episodes),
     }
+
+
+def by_cued_cube(episodes: list[dict]) -> dict[str, dict]:
+    """Per cued cube (a colour): its episodes, their success and how often the arm first headed for it. A policy
+    whose memory reads some colours and not others fails on those colours only, which the rates above average away."""
+    cubes = sorted({e["cued_cube"] for e in episodes})
+    split = {}
+    for cube in cubes:
+        mine = [e for e in episodes if e["cued_cube"] == cube]
+        split[str(cube)] = {
+            "episodes": len(mine),
+            "success": sum(e["outcome"] == "success" for e in mine) / len(mine),
+            "first_heading_cued": sum(e["first_heading"] == "cued cube" for e in mine) / len(mine),
+        }
+    return split
 
 
 def _shortfalls(episodes: list[dict], name: str, short: bool) -> list[float]:
@@ -165,6 +181,9 @@ def table(summary: dict) -> str:
         lines.append(f"| {name} | {rate:.2f} | {split} | {_centimetres(short)} | {_centimetres(past)} |")
     lines.append(f"| (moved before the cubes appeared) | {summary['moved_before_cubes_appeared']:.2f} |"
                  + " |" * (len(HEADINGS) + 2))
+    lines += ["", "| cued cube | episodes | success | first headed for it |", "|---|---|---|---|"]
+    lines += [f"| {cube} | {row['episodes']} | {row['success']:.2f} | {row['first_heading_cued']:.2f} |"
+              for cube, row in summary["by_cued_cube"].items()]
     return "\n".join(lines) + f"\n\n{summary['episodes']} episodes\n"
 
 

@@ -952,7 +952,7 @@ def test_shortfall_is_the_distance_left_along_the_way_to_the_cube():
 
 
 def test_outcome_summary_averages_stopping_short_and_overshooting_apart():
-    base = {"moved_before_cubes_appeared": False, "first_heading": "cued cube"}
+    base = {"moved_before_cubes_appeared": False, "first_heading": "cued cube", "cued_cube": 0}
     episodes = [{**base, "outcome": "stopped short", "shortfall": value} for value in (0.072, -0.070, 0.03, None)]
     summary = mikasa_outcomes.summarise([*episodes, {**base, "outcome": "success", "shortfall": 0.01}])
     assert summary["mean_stopped_short"]["stopped short"] == pytest.approx(0.051)
@@ -960,6 +960,23 @@ def test_outcome_summary_averages_stopping_short_and_overshooting_apart():
     assert summary["mean_overshoot"]["success"] is None and summary["mean_stopped_short"]["moving at the end"] is None
     row = next(line for line in mikasa_outcomes.table(summary).splitlines() if line.startswith("| stopped short |"))
     assert row.endswith("| 5.1 | 7.0 |")
+
+
+def test_outcome_summary_splits_success_by_the_cued_cube():
+    """A memory that reads some colours and not others fails on those only: the split shows what the mean hides."""
+    base = {"moved_before_cubes_appeared": False, "shortfall": 0.0}
+    episodes = [
+        {**base, "cued_cube": 2, "outcome": "success", "first_heading": "cued cube"},
+        {**base, "cued_cube": 2, "outcome": "success", "first_heading": "cued cube"},
+        {**base, "cued_cube": 0, "outcome": "rested on another cube", "first_heading": "wrong cube"},
+        {**base, "cued_cube": 0, "outcome": "success", "first_heading": "wrong cube"},
+    ]
+    split = mikasa_outcomes.summarise(episodes)["by_cued_cube"]
+    assert split == {
+        "0": {"episodes": 2, "success": 0.5, "first_heading_cued": 0.0},
+        "2": {"episodes": 2, "success": 1.0, "first_heading_cued": 1.0},
+    }
+    assert "| 0 | 2 | 0.50 | 0.00 |" in mikasa_outcomes.table(mikasa_outcomes.summarise(episodes))
 
 
 @pytest.mark.skipif(mikasa_skip_reason() is not None, reason=str(mikasa_skip_reason()))
