@@ -270,6 +270,13 @@ VPWEM_RECIPE_MEMORY_QUERY, VPWEM_RECIPE_MEMORY_IN_QUERY = (
     )
     for what, mode in (("memory-queried cubes", "second_read"), ("memory in the cube query", "encoder"))
 )
+# On rc9 seed 1 that row's four heads split the colours between them and left two colours to no head (seeds 2-3:
+# one head covers eight or nine): with one head the read that selects must cover every colour itself.
+VPWEM_RECIPE_MEMORY_IN_QUERY_ONE_HEAD = Variant(
+    f"{VPWEM_RECIPE_MEMORY_IN_QUERY.name} + one head",
+    (*VPWEM_RECIPE_MEMORY_IN_QUERY.flags, "--policy.state_entity_heads=1"),
+    entity_state=True,
+)
 # The same three changes on the headline row with the flat state MLP (any task): cheaper steps, and the upper
 # bound's flat MLP gained from them too (0.34 -> 0.46 on rc9_cue_visible).
 VPWEM_RECIPE_ONE_FRAME = Variant(
@@ -294,6 +301,7 @@ VARIANTS = {
                 MEMORY_OFF_ENTITIES_SLOT_VALUES, MEMORY_OFF_ENTITIES, MEMORY_OFF_ENTITIES_FRAME_ACTIONS,
                 MEMORY_OFF_ENTITIES_ONE_FRAME_DECAY, MEMORY_OFF_ENTITIES_NO_DECAY, MEMORY_OFF_ENTITIES_ONE_FRAME,
                 VPWEM_RECIPE_ENTITIES_ONE_FRAME, VPWEM_RECIPE_MEMORY_QUERY, VPWEM_RECIPE_MEMORY_IN_QUERY,
+                VPWEM_RECIPE_MEMORY_IN_QUERY_ONE_HEAD,
             ]
             if task.state_entities
             else []

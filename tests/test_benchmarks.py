@@ -443,6 +443,10 @@ def test_the_one_frame_rows_train_on_one_frame_and_one_action_without_weight_dec
                       (mikasa_memory.VPWEM_RECIPE_MEMORY_IN_QUERY, "encoder")):
         config = _parse_policy_flags(row.all_flags(mikasa_memory.BASE_FLAGS, task))
         assert row in mikasa_memory.VARIANTS["rc9"] and (config.state_entity_memory_query, config.n_obs_steps) == (mode, 1)
+    one_head = mikasa_memory.VPWEM_RECIPE_MEMORY_IN_QUERY_ONE_HEAD
+    config = _parse_policy_flags(one_head.all_flags(mikasa_memory.BASE_FLAGS, task))
+    assert one_head in mikasa_memory.VARIANTS["rc9"] and one_head.name.startswith(mikasa_memory.VPWEM_RECIPE_MEMORY_IN_QUERY.name)
+    assert (config.state_entity_heads, config.state_entity_memory_query, config.n_obs_steps) == (1, "encoder", 1)
 
 
 def test_the_success_plot_lays_out_the_memory_fix_rows_long_names(tmp_path):
