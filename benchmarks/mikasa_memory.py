@@ -260,9 +260,9 @@ VPWEM_RECIPE_ENTITIES_ONE_FRAME = Variant(
 # let the episodic memory query the newest frame's cubes, as the cue-visible frame's own features do in the upper
 # bound: a second read queried by the memory (`state_entity_memory_query=second_read`, 0.18; its attention stayed
 # uniform, 0.11-0.14 on the cued cube, while the encoder's own cue-less heads settled on fixed cubes), or the
-# memory in the encoder's own query (`encoder`, 0.62 / 0.94 / 0.92 on seeds 1-3; on `stock` 0.90 / 0.92 / 0.92, where
-# the row without it 0.90 / 0.86 / 0.92: its four heads' fixed cubes cover all three), so that no cue-less read of
-# the cubes is left for the denoiser.
+# memory in the encoder's own query (`encoder`, 0.62 / 0.94 / 0.92 on seeds 1-3; on `stock` 0.90 / 0.92 / 0.92,
+# where the row without it scores 0.90 / 0.86 / 0.92: its four heads' fixed cubes cover all three), so that no
+# cue-less read of the cubes is left for the denoiser.
 VPWEM_RECIPE_MEMORY_QUERY, VPWEM_RECIPE_MEMORY_IN_QUERY = (
     Variant(
         f"{VPWEM_RECIPE_ENTITIES_ONE_FRAME.name} + {what}",
