@@ -15,6 +15,11 @@ def load_policy(path: Path, **config_overrides):
     """``config_overrides`` replace saved config fields before the policy is built (e.g. an inference-only
     ``n_action_steps``), and the config is validated again with them. Returns (policy in eval mode,
     preprocessor, postprocessor)."""
+    if not (Path(path) / "config.json").is_file():  # else LeRobot takes it for a hub repo id and says so, offline
+        raise SystemExit(
+            f"{path} is not a checkpoint folder (no config.json there; relative paths start at {Path.cwd()}): pass "
+            "a run's train/checkpoints/<step>/pretrained_model folder."
+        )
     config = PreTrainedConfig.from_pretrained(path)
     for name in config_overrides:
         if not hasattr(config, name):

@@ -1025,6 +1025,11 @@ def test_mikasa_outcomes_rolls_a_saved_checkpoint_and_overrides_its_inference_se
         mikasa_outcomes.main(["--policy-path", str(tmp_path / "model"), "--task", "rgb"])
 
 
+def test_a_checkpoint_path_that_is_no_folder_is_refused_with_what_to_pass(tmp_path):
+    with pytest.raises(SystemExit, match=r"not a checkpoint folder \(no config.json there; relative paths start at "):
+        checkpoints.load_policy(tmp_path / "runs/train/checkpoints/012000/pretrained_model")
+
+
 def test_the_per_run_sweep_table_shows_early_moves_where_they_were_probed():
     run = {"task": "t", "variant": "v", "steps": 10, "success": 0.8}
     old = {**run, "seed": 1}  # recorded before the probe counted early moves
