@@ -272,7 +272,8 @@ VPWEM_RECIPE_MEMORY_QUERY, VPWEM_RECIPE_MEMORY_IN_QUERY = (
     for what, mode in (("memory-queried cubes", "second_read"), ("memory in the cube query", "encoder"))
 )
 # On rc9 seed 1 that row's four heads split the colours between them and left two colours to no head (seeds 2-3:
-# one head covers eight or nine): with one head the read that selects must cover every colour itself.
+# one head covers eight or nine). With one head the read that selects must cover every colour itself: 0.32 on seed
+# 1 (four heads: 0.62); it selected for three colours, and the memory held the cue less well (0.77-0.93).
 VPWEM_RECIPE_MEMORY_IN_QUERY_ONE_HEAD = Variant(
     f"{VPWEM_RECIPE_MEMORY_IN_QUERY.name} + one head",
     (*VPWEM_RECIPE_MEMORY_IN_QUERY.flags, "--policy.state_entity_heads=1"),
