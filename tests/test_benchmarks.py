@@ -975,12 +975,12 @@ def test_outcome_summary_splits_success_by_the_cued_cube():
         {**base, "cued_cube": 0, "outcome": "rested on another cube", "first_heading": "wrong cube"},
         {**base, "cued_cube": 0, "outcome": "success", "first_heading": "wrong cube"},
     ]
-    split = mikasa_outcomes.summarise(episodes)["by_cued_cube"]
-    assert split == {
+    summary = mikasa_outcomes.summarise(episodes)
+    assert summary["by_cued_cube"] == {
         "0": {"episodes": 2, "success": 0.5, "first_heading_cued": 0.0},
         "2": {"episodes": 2, "success": 1.0, "first_heading_cued": 1.0},
     }
-    assert "| 0 | 2 | 0.50 | 0.00 |" in mikasa_outcomes.table(mikasa_outcomes.summarise(episodes))
+    assert "| 0 | 2 | 0.50 | 0.00 |" in mikasa_outcomes.table(summary)
 
 
 @pytest.mark.skipif(mikasa_skip_reason() is not None, reason=str(mikasa_skip_reason()))
