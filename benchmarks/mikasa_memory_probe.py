@@ -102,17 +102,25 @@ def probe(policy, preprocessor, dataset: LeRobotDataset, frames: list[int], n_ep
 
 def attention_on_cued(weights: torch.Tensor, cued: torch.Tensor) -> dict:
     """weights (F, heads, cubes) over frames whose cued cube is cued (F,): the best head (the one that reads the
-    cued cube most), its mean weight on the cued cube and how often that cube is its argmax; and the cued colours
-    that no head picks (its argmax) in at least half of their frames. Heads can split the colours between them, so
-    a best head that picks the cued cube half of the time may leave no colour unread, or two colours to none."""
+    cued cube most), its mean weight on the cued cube and how often that cube is its argmax; the cued colours
+    that no head picks (its argmax) in at least half of their frames; and, per cued colour, the cube each head
+    picks most often with its share of that colour's frames (``picks``: str(colour) -> [[cube, share] per head]).
+    Heads can split the colours between them, so a best head that picks the cued cube half of the time may leave
+    no colour unread, or two colours to none."""
     on_cued = weights[torch.arange(len(cued)), :, cued]  # (F, heads)
     best = int(on_cued.mean(0).argmax())
-    picked = weights.argmax(-1) == cued[:, None]  # (F, heads)
+    argmax = weights.argmax(-1)  # (F, heads)
+    picked = argmax == cued[:, None]
     peak = weights.max(-1).values.mean()  # 1: every head reads one cube alone, 1 / cubes: uniform
     unread = [int(c) for c in cued.unique() if picked[cued == c].float().mean(0).max() < 0.5]
+    picks = {}
+    for colour in cued.unique():
+        usual = argmax[cued == colour].mode(0).values  # (heads,)
+        share = (argmax[cued == colour] == usual).float().mean(0)
+        picks[str(int(colour))] = [[int(cube), round(float(part), 3)] for cube, part in zip(usual, share, strict=True)]
     return {
         "head": best, "weight": float(on_cued[:, best].mean()), "argmax": float(picked[:, best].float().mean()),
-        "peak": float(peak), "unread_colours": unread,
+        "peak": float(peak), "unread_colours": unread, "picks": picks,
     }
 
 
@@ -156,15 +164,23 @@ def table(rows: list[dict]) -> str:
         lines += [
             "",
             "| frame t | read of the newest frame's cubes | best head's weight on the cued cube | cued cube is its "
-            "argmax | heaviest weight, mean over heads | cued colours no head picks |",
-            "|---|---|---|---|---|---|",
+            "argmax | heaviest weight, mean over heads | cued colours no head picks | the cube each head picks "
+            "for them |",
+            "|---|---|---|---|---|---|---|",
         ]
         lines += [
             f"| {r['frame']} | {r['what']} | {r['weight']:.3f} | {r['argmax']:.2f} | {r['peak']:.2f} | "
-            f"{', '.join(map(str, r['unread_colours'])) or 'none'} |"
+            f"{', '.join(map(str, r['unread_colours'])) or 'none'} | {_usual_cubes(r) or '-'} |"
             for r in reads
         ]
     return "\n".join(lines)
+
+
+def _usual_cubes(read: dict) -> str:
+    """"colour: each head's most-picked cube" for the unread colours of one read, e.g. "0: 8, 1, 7, 5"."""
+    picks = read.get("picks", {})  # colour (a JSON key: str) -> [[cube, share] per head]; older records have none
+    usual = {colour: picks[str(colour)] for colour in read["unread_colours"] if str(colour) in picks}
+    return "; ".join(f"{colour}: {', '.join(str(cube) for cube, _ in heads)}" for colour, heads in usual.items())
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -724,7 +724,11 @@ def test_the_cued_cube_score_names_the_colours_that_no_head_picks():
     one_hot = torch.eye(3)
     cued = torch.tensor([0, 0, 1, 1, 2, 2])
     split = torch.stack([one_hot[[0, 0, 1, 1, 0, 0]], one_hot[[1, 1, 0, 0, 0, 0]]], dim=1)  # (F=6, H=2, 3)
-    assert mikasa_memory_probe.attention_on_cued(split, cued)["unread_colours"] == [2]
+    unread = mikasa_memory_probe.attention_on_cued(split, cued)
+    assert unread["unread_colours"] == [2]
+    assert unread["picks"]["2"] == [[0, 1.0], [0, 1.0]]  # colour 2: both heads read cube 0 instead
+    assert unread["picks"]["0"] == [[0, 1.0], [1, 1.0]]
+    assert "| 2: 0, 0 |" in mikasa_memory_probe.table([{"frame": 10, "what": "read", **unread}])
     split[4:, 1] = one_hot[2]
     score = mikasa_memory_probe.attention_on_cued(split, cued)
     assert score["unread_colours"] == [] and score["argmax"] == pytest.approx(2 / 3)

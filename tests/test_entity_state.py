@@ -4,7 +4,7 @@ import pytest
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
-from lerobot_vpwem.nn.entity_state import EntityStateEncoder
+from lerobot_vpwem.nn.entity_state import EntityStateEncoder, key_dropout_mask
 from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy, memory_card_section
 
 from helpers import STATE_DIM, history_batch, tiny_config
@@ -66,6 +66,51 @@ def test_the_rest_of_the_state_decides_which_object_is_read():
     assert without_context(None, env[:, : OBJECTS * RECORD]).shape == (1, 32)  # a learned query alone
 
 
+def test_key_dropout_hides_objects_from_heads_but_never_all_of_them():
+    torch.manual_seed(0)
+    assert key_dropout_mask(4, 2, OBJECTS, 0.0, torch.device("cpu")) is None
+    mask = key_dropout_mask(2000, 4, 9, 0.25, torch.device("cpu"))  # (rows * heads, 1, keys)
+    assert mask.shape == (8000, 1, 9)
+    assert 0.23 < mask.float().mean() < 0.27
+    assert not mask.all(-1).any()
+    nearly_all = key_dropout_mask(500, 2, 2, 0.95, torch.device("cpu"))
+    assert not nearly_all.all(-1).any() and nearly_all.any()  # a row that would hide both hides neither
+
+
+def test_key_dropout_acts_in_training_only_and_a_hidden_object_gets_no_weight():
+    torch.manual_seed(0)
+    plain = EntityStateEncoder(STATE_DIM, ENV_DIM, OBJECTS, RECORD, dim=16, heads=2, slot_in_values=False)
+    dropping = EntityStateEncoder(STATE_DIM, ENV_DIM, OBJECTS, RECORD, dim=16, heads=2, slot_in_values=False, key_dropout=0.5)
+    dropping.load_state_dict(plain.state_dict())
+    robot, env = torch.randn(64, STATE_DIM), torch.randn(64, ENV_DIM)
+    plain.eval(), dropping.eval()
+    torch.testing.assert_close(dropping(robot, env), plain(robot, env))  # evaluation: every object is read
+    dropping.train()
+    weights = dropping.attention_weights(robot, env)  # (N, heads, objects)
+    torch.testing.assert_close(weights.sum(-1), torch.ones(64, 2))
+    hidden = weights == 0
+    assert 0.3 < hidden.float().mean() < 0.5  # p = 0.5, less the rows that would have hidden all three
+    assert not hidden.all(-1).any()
+    assert not torch.allclose(dropping(robot, env), plain(robot, env), atol=1e-4)
+
+
+def test_a_saturated_head_learns_about_another_object_only_when_its_own_is_hidden():
+    """The head reads object 0 alone (weight ~1): the loss's gradient on object 1's record vanishes without
+    key dropout and is back whenever object 0 is hidden from that head."""
+    torch.manual_seed(0)
+    encoder = EntityStateEncoder(0, OBJECTS * RECORD, OBJECTS, RECORD, dim=16, heads=1, slot_in_values=False)
+    with torch.no_grad():
+        encoder.query.copy_(encoder.slot[0] * 50.0)  # a query aligned with object 0's slot: saturated
+    env = torch.randn(32, OBJECTS * RECORD, requires_grad=True)
+    record_grad = {}
+    for p in (0.0, 0.5):
+        encoder.key_dropout = p
+        env.grad = None
+        encoder(None, env)[:, 16:].sum().backward()
+        record_grad[p] = env.grad[:, RECORD : 2 * RECORD].abs().sum()  # object 1's record
+    assert record_grad[0.5] > 1000 * record_grad[0.0], record_grad
+
+
 def test_a_policy_with_entity_state_trains_its_record_encoder_instead_of_the_flat_mlp():
     torch.manual_seed(0)
     policy = VpwemPolicy(entity_config())
@@ -90,6 +135,10 @@ def test_bad_entity_layouts_are_refused_with_the_fix():
         entity_config(state_entity_heads=5)
     with pytest.raises(ValueError, match=r"`state_entity_slots` must be one of \('keys', 'keys_values'\)"):
         entity_config(state_entity_slots="values")
+    with pytest.raises(ValueError, match=r"`state_entity_key_dropout` is a probability in \[0, 1\), got 1"):
+        entity_config(state_entity_key_dropout=1.0)
+    with pytest.raises(ValueError, match="set `state_entities` / `state_entity_size`, or leave it at 0"):
+        tiny_config(state_entity_key_dropout=0.2)
     with pytest.raises(ValueError, match=r"3 x 5 = 15 features, but `observation.environment_state` has 14"):
         VpwemPolicy(entity_config(state_entity_size=5))
     with pytest.raises(ValueError, match="state_entities=0"):
@@ -137,6 +186,11 @@ def test_the_memory_picks_which_of_the_newest_frames_objects_is_read(mode, card)
     model.condition(working, episodic, newest).square().sum().backward()  # through the newest token only
     assert model.encoder.entity_state.entity[0].weight.grad.abs().sum() > 0  # the records it reads train too
     assert card in memory_card_section(policy.config)
+    dropping = VpwemPolicy(entity_config(state_entity_memory_query=mode, state_entity_key_dropout=0.25))
+    assert "key dropout 0.25" in memory_card_section(dropping.config)
+    assert dropping.model.encoder.entity_state.key_dropout == 0.25
+    if mode == "second_read":
+        assert dropping.model.object_read.key_dropout == 0.25
 
 
 @pytest.mark.parametrize("mode", ["second_read", "encoder"])

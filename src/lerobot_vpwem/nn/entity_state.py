@@ -13,6 +13,12 @@ measured above), or into the keys only, so that what is read is the record alone
 values, the attended vector is mostly the (unit-scale, random) slot embedding of whichever objects are read, so
 the loss's gradient on the attention weights, (value_i - mean value) . dL/d(attended), says little about which
 object's *record* the action needs; the trained attention settled on fixed slots whatever the cue.
+
+Key dropout (``key_dropout``, DropKey: Li et al., CVPR 2023) hides each object from each head with that probability
+in training, before the softmax. A head whose softmax has settled on one object passes almost no gradient to
+the others (d weight_j / d logit_j = w_j (1 - w_j)), so a selector that reads the wrong object for some cue never
+learns otherwise; with that object hidden, the weight spreads over the rest and the loss can pull the right
+one up, and heads that share the objects are rewarded over heads that split them.
 """
 
 from __future__ import annotations
@@ -21,6 +27,29 @@ import torch
 from torch import Tensor, nn
 
 from lerobot_vpwem.nn.mlp import mish_mlp
+
+
+def key_dropout_mask(batch: int, heads: int, n_keys: int, p: float, device: torch.device) -> Tensor | None:
+    """A boolean attention mask (batch * heads, 1, n_keys) for ``nn.MultiheadAttention``: True hides that key from
+    that head of that row, each with probability p; a row that would hide every key hides none. None when p = 0."""
+    if p == 0:
+        return None
+    hidden = torch.rand(batch * heads, 1, n_keys, device=device) < p
+    return hidden & ~hidden.all(-1, keepdim=True)
+
+
+def attend_objects(
+    attend: nn.MultiheadAttention, query: Tensor, keys: Tensor, values: Tensor, key_dropout: float, need_weights: bool
+) -> tuple[Tensor, Tensor | None]:
+    """One query per row over its objects: query (N, D), keys / values (N, E, D). Returns the attended vector
+    (N, D) and, with need_weights, each head's weights (N, heads, E). In training, key_dropout hides objects
+    from heads (see the module doc)."""
+    n, n_keys = keys.shape[:2]
+    mask = key_dropout_mask(n, attend.num_heads, n_keys, key_dropout if attend.training else 0.0, keys.device)
+    attended, weights = attend(
+        query[:, None], keys, values, attn_mask=mask, need_weights=need_weights, average_attn_weights=False
+    )  # (N, 1, D), (N, heads, 1, E)
+    return attended[:, 0], None if weights is None else weights[:, :, 0]
 
 
 class EntityStateEncoder(nn.Module):
@@ -37,9 +66,10 @@ class EntityStateEncoder(nn.Module):
         dim: int,
         heads: int,
         slot_in_values: bool = True,
+        key_dropout: float = 0.0,
     ):
         super().__init__()
-        self.slot_in_values = slot_in_values
+        self.slot_in_values, self.key_dropout = slot_in_values, key_dropout
         self.entities_dim = n_entities * entity_size
         if self.entities_dim > env_dim:
             raise ValueError(
@@ -83,10 +113,8 @@ class EntityStateEncoder(nn.Module):
             query = query + self.context(torch.cat(context_inputs, dim=-1))
         if query_bias is not None:
             query = query + query_bias
-        attended, weights = self.attend(
-            query[:, None], keys, values, need_weights=need_weights, average_attn_weights=False
-        )  # (N, 1, dim), (N, heads, 1, E)
-        return query, attended[:, 0], None if weights is None else weights[:, :, 0]
+        attended, weights = attend_objects(self.attend, query, keys, values, self.key_dropout, need_weights)
+        return query, attended, weights
 
 
 class MemoryQueriedObjectRead(nn.Module):
@@ -103,8 +131,9 @@ class MemoryQueriedObjectRead(nn.Module):
     while the encoder's own cue-less heads settled on fixed cubes: ``"encoder"`` puts the memory into that
     query instead."""
 
-    def __init__(self, dim: int, n_memory_tokens: int, heads: int):
+    def __init__(self, dim: int, n_memory_tokens: int, heads: int, key_dropout: float = 0.0):
         super().__init__()
+        self.key_dropout = key_dropout
         self.from_memory = nn.Linear(n_memory_tokens * dim, dim)
         self.from_frame = nn.Linear(dim, dim)
         self.attend = nn.MultiheadAttention(dim, heads, batch_first=True)
@@ -122,7 +151,6 @@ class MemoryQueriedObjectRead(nn.Module):
     def _read(self, objects, env_state, frame, memory, need_weights: bool) -> tuple[Tensor, Tensor | None]:
         keys, values = objects.objects(env_state)  # (B, E, D) each
         query = self.from_memory(memory.flatten(1)) + self.from_frame(frame)  # (B, D)
-        attended, weights = self.attend(
-            query[:, None], keys, values, need_weights=need_weights, average_attn_weights=False
-        )  # (B, 1, D), (B, heads, 1, E)
-        return self.out(attended[:, 0]), None if weights is None else weights[:, :, 0]
+        attended, weights = attend_objects(self.attend, query, keys, values, self.key_dropout, need_weights)
+        return self.out(attended), weights
+

@@ -133,6 +133,10 @@ class MemoryPolicyConfig(PreTrainedConfig):
     # encoder's own query when it encodes the newest frame (frames pushed into the memory are encoded without).
     # Needs `state_entities` and the episodic memory.
     state_entity_memory_query: str = "none"
+    # Hide each object from each attention head with this probability in training (DropKey, before the softmax;
+    # every read of the objects). A head whose softmax has settled on the wrong object for some cue gets no
+    # gradient towards the right one (nn/entity_state.py); hiding what it reads lets the loss move it. 0 = off.
+    state_entity_key_dropout: float = 0.0
 
     # --- Contextual memory compressor -------------------------------------------------------------
     use_episodic_memory: bool = True  # False: the plain transformer DP with the same denoiser
@@ -301,6 +305,15 @@ class MemoryPolicyConfig(PreTrainedConfig):
         if self.state_entities:
             _require_divides("state_entity_heads", self.state_entity_heads, self.dim_model)
         _choice("state_entity_slots", self.state_entity_slots, ENTITY_SLOT_MODES)
+        _require(
+            0 <= self.state_entity_key_dropout < 1,
+            f"`state_entity_key_dropout` is a probability in [0, 1), got {self.state_entity_key_dropout}.",
+        )
+        _require(
+            self.state_entity_key_dropout == 0 or self.state_entities > 0,
+            "`state_entity_key_dropout` hides objects of `observation.environment_state` from the entity attention: "
+            "set `state_entities` / `state_entity_size`, or leave it at 0.",
+        )
         _choice("state_entity_memory_query", self.state_entity_memory_query, ENTITY_MEMORY_QUERY_MODES)
         _require(
             self.state_entity_memory_query == "none" or (self.state_entities > 0 and self.use_episodic_memory),
