@@ -282,10 +282,12 @@ VPWEM_RECIPE_MEMORY_IN_QUERY_ONE_HEAD = Variant(
 # Seed 1's selecting head reads cube 8 with weight ~1 when the cue is 0 or 4, so those colours pass it no gradient
 # towards their own cube; key dropout (`state_entity_key_dropout`) hides each cube from each head a quarter of the
 # time in training, so the softmax spreads over the rest and the loss can move it.
-VPWEM_RECIPE_MEMORY_IN_QUERY_KEY_DROPOUT = Variant(
-    f"{VPWEM_RECIPE_MEMORY_IN_QUERY.name} + key dropout 0.25",
-    (*VPWEM_RECIPE_MEMORY_IN_QUERY.flags, "--policy.state_entity_key_dropout=0.25"),
-    entity_state=True,
+# QK-norm (`state_entity_qk_norm`) bounds the attention logits instead, so no head settles that hard.
+VPWEM_RECIPE_MEMORY_IN_QUERY_KEY_DROPOUT, VPWEM_RECIPE_MEMORY_IN_QUERY_QK_NORM = (
+    Variant(f"{VPWEM_RECIPE_MEMORY_IN_QUERY.name} + {what}", (*VPWEM_RECIPE_MEMORY_IN_QUERY.flags, flag), entity_state=True)
+    for what, flag in (
+        ("key dropout 0.25", "--policy.state_entity_key_dropout=0.25"), ("QK-norm", "--policy.state_entity_qk_norm=true")
+    )
 )
 # The same three changes on the headline row with the flat state MLP (any task): cheaper steps, and the upper
 # bound's flat MLP gained from them too (0.34 -> 0.46 on rc9_cue_visible).
@@ -312,6 +314,7 @@ VARIANTS = {
                 MEMORY_OFF_ENTITIES_ONE_FRAME_DECAY, MEMORY_OFF_ENTITIES_NO_DECAY, MEMORY_OFF_ENTITIES_ONE_FRAME,
                 VPWEM_RECIPE_ENTITIES_ONE_FRAME, VPWEM_RECIPE_MEMORY_QUERY, VPWEM_RECIPE_MEMORY_IN_QUERY,
                 VPWEM_RECIPE_MEMORY_IN_QUERY_ONE_HEAD, VPWEM_RECIPE_MEMORY_IN_QUERY_KEY_DROPOUT,
+                VPWEM_RECIPE_MEMORY_IN_QUERY_QK_NORM,
             ]
             if task.state_entities
             else []

@@ -4,7 +4,7 @@ import pytest
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
-from lerobot_vpwem.nn.entity_state import EntityStateEncoder, key_dropout_mask
+from lerobot_vpwem.nn.entity_state import EntityStateEncoder, ObjectAttention, key_dropout_mask
 from lerobot_vpwem.policies.vpwem.modeling_vpwem import VpwemPolicy, memory_card_section
 
 from helpers import STATE_DIM, history_batch, tiny_config
@@ -69,8 +69,8 @@ def test_the_rest_of_the_state_decides_which_object_is_read():
 def test_key_dropout_hides_objects_from_heads_but_never_all_of_them():
     torch.manual_seed(0)
     assert key_dropout_mask(4, 2, OBJECTS, 0.0, torch.device("cpu")) is None
-    mask = key_dropout_mask(2000, 4, 9, 0.25, torch.device("cpu"))  # (rows * heads, 1, keys)
-    assert mask.shape == (8000, 1, 9)
+    mask = key_dropout_mask(2000, 4, 9, 0.25, torch.device("cpu"))  # (rows, heads, keys)
+    assert mask.shape == (2000, 4, 9)
     assert 0.23 < mask.float().mean() < 0.27
     assert not mask.all(-1).any()
     nearly_all = key_dropout_mask(500, 2, 2, 0.95, torch.device("cpu"))
@@ -104,11 +104,42 @@ def test_a_saturated_head_learns_about_another_object_only_when_its_own_is_hidde
     env = torch.randn(32, OBJECTS * RECORD, requires_grad=True)
     record_grad = {}
     for p in (0.0, 0.5):
-        encoder.key_dropout = p
+        encoder.attend.key_dropout = p
         env.grad = None
         encoder(None, env)[:, 16:].sum().backward()
         record_grad[p] = env.grad[:, RECORD : 2 * RECORD].abs().sum()  # object 1's record
     assert record_grad[0.5] > 1000 * record_grad[0.0], record_grad
+
+
+def test_the_object_attention_computes_what_torch_multihead_attention_does():
+    torch.manual_seed(0)
+    attention = ObjectAttention(16, 4)
+    query, keys, values = torch.randn(5, 16), torch.randn(5, 7, 16), torch.randn(5, 7, 16)
+    attended, weights = attention(query, keys, values)
+    expected, expected_weights = torch.nn.MultiheadAttention.forward(
+        attention, query[:, None], keys, values, average_attn_weights=False
+    )
+    torch.testing.assert_close(attended, expected[:, 0])
+    torch.testing.assert_close(weights, expected_weights[:, :, 0])
+    assert "q_norm.weight" not in attention.state_dict()  # checkpoints without QK-norm keep their keys
+
+
+def test_qk_norm_keeps_a_head_from_saturating_however_large_its_query():
+    """Without QK-norm a 100x query drives each head to one object and the others' records get no gradient;
+    with it the weights stay where they were and the gradient stays."""
+    torch.manual_seed(0)
+    grads, peaks = {}, {}
+    for qk_norm in (False, True):
+        torch.manual_seed(0)
+        encoder = EntityStateEncoder(0, OBJECTS * RECORD, OBJECTS, RECORD, dim=16, heads=2, qk_norm=qk_norm)
+        env = torch.randn(32, OBJECTS * RECORD, requires_grad=True)
+        with torch.no_grad():
+            encoder.query.copy_(torch.randn(16) * 100.0)
+        peaks[qk_norm] = encoder.attention_weights(None, env).max(-1).values.min()
+        encoder(None, env)[:, 16:].sum().backward()
+        grads[qk_norm] = env.grad.abs().sum(0).unflatten(0, (OBJECTS, RECORD)).sum(-1).min()  # least-read object
+    assert peaks[False] > 0.999 and peaks[True] < 0.99, peaks
+    assert grads[True] > 1000 * grads[False], grads
 
 
 def test_a_policy_with_entity_state_trains_its_record_encoder_instead_of_the_flat_mlp():
@@ -137,8 +168,9 @@ def test_bad_entity_layouts_are_refused_with_the_fix():
         entity_config(state_entity_slots="values")
     with pytest.raises(ValueError, match=r"`state_entity_key_dropout` is a probability in \[0, 1\), got 1"):
         entity_config(state_entity_key_dropout=1.0)
-    with pytest.raises(ValueError, match="set `state_entities` / `state_entity_size`, or leave it at 0"):
-        tiny_config(state_entity_key_dropout=0.2)
+    for flag in ({"state_entity_key_dropout": 0.2}, {"state_entity_qk_norm": True}):
+        with pytest.raises(ValueError, match="set `state_entities` / `state_entity_size`, or leave them off"):
+            tiny_config(**flag)
     with pytest.raises(ValueError, match=r"3 x 5 = 15 features, but `observation.environment_state` has 14"):
         VpwemPolicy(entity_config(state_entity_size=5))
     with pytest.raises(ValueError, match="state_entities=0"):
@@ -188,9 +220,14 @@ def test_the_memory_picks_which_of_the_newest_frames_objects_is_read(mode, card)
     assert card in memory_card_section(policy.config)
     dropping = VpwemPolicy(entity_config(state_entity_memory_query=mode, state_entity_key_dropout=0.25))
     assert "key dropout 0.25" in memory_card_section(dropping.config)
-    assert dropping.model.encoder.entity_state.key_dropout == 0.25
+    assert dropping.model.encoder.entity_state.attend.key_dropout == 0.25
     if mode == "second_read":
-        assert dropping.model.object_read.key_dropout == 0.25
+        assert dropping.model.object_read.attend.key_dropout == 0.25
+    normed = VpwemPolicy(entity_config(state_entity_memory_query=mode, state_entity_qk_norm=True))
+    assert "QK-norm" in memory_card_section(normed.config)
+    assert normed.model.encoder.entity_state.attend.q_norm is not None
+    if mode == "second_read":
+        assert normed.model.object_read.attend.k_norm is not None
 
 
 @pytest.mark.parametrize("mode", ["second_read", "encoder"])

@@ -41,6 +41,7 @@ class ObservationEncoder(nn.Module):
                 config.state_entity_heads,
                 slot_in_values=config.state_entity_slots == "keys_values",
                 key_dropout=config.state_entity_key_dropout,
+                qk_norm=config.state_entity_qk_norm,
             )
             low_dim_features = self.entity_state.feature_dim
         elif self.low_dim_keys:

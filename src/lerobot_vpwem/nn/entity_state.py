@@ -30,26 +30,44 @@ from lerobot_vpwem.nn.mlp import mish_mlp
 
 
 def key_dropout_mask(batch: int, heads: int, n_keys: int, p: float, device: torch.device) -> Tensor | None:
-    """A boolean attention mask (batch * heads, 1, n_keys) for ``nn.MultiheadAttention``: True hides that key from
-    that head of that row, each with probability p; a row that would hide every key hides none. None when p = 0."""
+    """A boolean mask (batch, heads, n_keys): True hides that key from that head of that row, each with probability
+    p; a row that would hide every key hides none. None when p = 0."""
     if p == 0:
         return None
-    hidden = torch.rand(batch * heads, 1, n_keys, device=device) < p
+    hidden = torch.rand(batch, heads, n_keys, device=device) < p
     return hidden & ~hidden.all(-1, keepdim=True)
 
 
-def attend_objects(
-    attend: nn.MultiheadAttention, query: Tensor, keys: Tensor, values: Tensor, key_dropout: float, need_weights: bool
-) -> tuple[Tensor, Tensor | None]:
-    """One query per row over its objects: query (N, D), keys / values (N, E, D). Returns the attended vector
-    (N, D) and, with need_weights, each head's weights (N, heads, E). In training, key_dropout hides objects
-    from heads (see the module doc)."""
-    n, n_keys = keys.shape[:2]
-    mask = key_dropout_mask(n, attend.num_heads, n_keys, key_dropout if attend.training else 0.0, keys.device)
-    attended, weights = attend(
-        query[:, None], keys, values, attn_mask=mask, need_weights=need_weights, average_attn_weights=False
-    )  # (N, 1, D), (N, heads, 1, E)
-    return attended[:, 0], None if weights is None else weights[:, :, 0]
+class ObjectAttention(nn.MultiheadAttention):
+    """One query per row over that row's objects, ``nn.MultiheadAttention``'s parameters and arithmetic, plus
+    key dropout in training and, with ``qk_norm``, a LayerNorm on each head's query and keys (QK-norm, as in
+    Dehghani et al., 2023): the logits are then bounded by the norms' gains instead of growing with the query and
+    key scales, so a head cannot drive its softmax to one object far enough to stop learning."""
+
+    def __init__(self, dim: int, heads: int, key_dropout: float = 0.0, qk_norm: bool = False):
+        super().__init__(dim, heads, batch_first=True)
+        self.key_dropout = key_dropout
+        self.q_norm = nn.LayerNorm(self.head_dim) if qk_norm else None
+        self.k_norm = nn.LayerNorm(self.head_dim) if qk_norm else None
+
+    def forward(self, query: Tensor, keys: Tensor, values: Tensor) -> tuple[Tensor, Tensor]:
+        """query (N, D), keys / values (N, E, D). Returns the attended vector (N, D) and each head's weights
+        (N, heads, E)."""
+        w_q, w_k, w_v = self.in_proj_weight.chunk(3)
+        b_q, b_k, b_v = self.in_proj_bias.chunk(3)
+        heads = (self.num_heads, self.head_dim)
+        q = nn.functional.linear(query, w_q, b_q).unflatten(-1, heads)  # (N, H, d)
+        k = nn.functional.linear(keys, w_k, b_k).unflatten(-1, heads)  # (N, E, H, d)
+        v = nn.functional.linear(values, w_v, b_v).unflatten(-1, heads)  # (N, E, H, d)
+        if self.q_norm is not None:
+            q, k = self.q_norm(q), self.k_norm(k)
+        logits = torch.einsum("nhd,nehd->nhe", q, k) / self.head_dim**0.5  # (N, H, E)
+        hidden = key_dropout_mask(*logits.shape, self.key_dropout if self.training else 0.0, logits.device)
+        if hidden is not None:
+            logits = logits.masked_fill(hidden, float("-inf"))
+        weights = logits.softmax(-1)
+        attended = torch.einsum("nhe,nehd->nhd", weights, v).flatten(1)  # (N, D)
+        return self.out_proj(attended), weights
 
 
 class EntityStateEncoder(nn.Module):
@@ -67,9 +85,10 @@ class EntityStateEncoder(nn.Module):
         heads: int,
         slot_in_values: bool = True,
         key_dropout: float = 0.0,
+        qk_norm: bool = False,
     ):
         super().__init__()
-        self.slot_in_values, self.key_dropout = slot_in_values, key_dropout
+        self.slot_in_values = slot_in_values
         self.entities_dim = n_entities * entity_size
         if self.entities_dim > env_dim:
             raise ValueError(
@@ -82,20 +101,20 @@ class EntityStateEncoder(nn.Module):
         context_dim = robot_dim + env_dim - self.entities_dim
         self.context = mish_mlp(context_dim, dim) if context_dim else None
         self.query = nn.Parameter(torch.zeros(dim))  # the whole query when there is no context
-        self.attend = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.attend = ObjectAttention(dim, heads, key_dropout, qk_norm)
         self.feature_dim = 2 * dim
 
     def forward(self, robot_state: Tensor | None, env_state: Tensor, query_bias: Tensor | None = None) -> Tensor:
         """robot_state (N, robot_dim) or None, env_state (N, env_dim); query_bias (N, dim), added to the query (what
         the episodic memory says, ``state_entity_memory_query="encoder"``). Returns (N, 2 * dim)."""
-        query, attended, _ = self._read(robot_state, env_state, query_bias, need_weights=False)
+        query, attended, _ = self._read(robot_state, env_state, query_bias)
         return torch.cat([query, attended], dim=-1)
 
     def attention_weights(
         self, robot_state: Tensor | None, env_state: Tensor, query_bias: Tensor | None = None
     ) -> Tensor:
         """How much each head reads each entity: (N, heads, E), rows sum to 1 (what the read-outs are judged by)."""
-        return self._read(robot_state, env_state, query_bias, need_weights=True)[2]
+        return self._read(robot_state, env_state, query_bias)[2]
 
     def objects(self, env_state: Tensor) -> tuple[Tensor, Tensor]:
         """The attention's keys and values over the objects of env_state (N, env_dim): (N, E, dim) each."""
@@ -104,8 +123,8 @@ class EntityStateEncoder(nn.Module):
         keys = content + self.slot
         return keys, keys if self.slot_in_values else content
 
-    def _read(self, robot_state: Tensor | None, env_state: Tensor, query_bias: Tensor | None, need_weights: bool) -> tuple:
-        """(query (N, dim), attended (N, dim), per-head weights (N, heads, E) or None)."""
+    def _read(self, robot_state: Tensor | None, env_state: Tensor, query_bias: Tensor | None) -> tuple:
+        """(query (N, dim), attended (N, dim), per-head weights (N, heads, E))."""
         keys, values = self.objects(env_state)
         context_inputs = [x for x in (robot_state, env_state[:, self.entities_dim :]) if x is not None]
         query = self.query.expand(len(env_state), -1)  # (N, dim)
@@ -113,7 +132,7 @@ class EntityStateEncoder(nn.Module):
             query = query + self.context(torch.cat(context_inputs, dim=-1))
         if query_bias is not None:
             query = query + query_bias
-        attended, weights = attend_objects(self.attend, query, keys, values, self.key_dropout, need_weights)
+        attended, weights = self.attend(query, keys, values)
         return query, attended, weights
 
 
@@ -131,26 +150,25 @@ class MemoryQueriedObjectRead(nn.Module):
     while the encoder's own cue-less heads settled on fixed cubes: ``"encoder"`` puts the memory into that
     query instead."""
 
-    def __init__(self, dim: int, n_memory_tokens: int, heads: int, key_dropout: float = 0.0):
+    def __init__(self, dim: int, n_memory_tokens: int, heads: int, key_dropout: float = 0.0, qk_norm: bool = False):
         super().__init__()
-        self.key_dropout = key_dropout
         self.from_memory = nn.Linear(n_memory_tokens * dim, dim)
         self.from_frame = nn.Linear(dim, dim)
-        self.attend = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.attend = ObjectAttention(dim, heads, key_dropout, qk_norm)
         self.out = nn.Linear(dim, dim)
 
     def forward(self, objects: EntityStateEncoder, env_state: Tensor, frame: Tensor, memory: Tensor) -> Tensor:
         """env_state (B, env_dim) and embedding frame (B, D) of the newest frame, memory (B, M, D). Returns the
         newest working-memory token's residual (B, D)."""
-        return self._read(objects, env_state, frame, memory, need_weights=False)[0]
+        return self._read(objects, env_state, frame, memory)[0]
 
     def attention_weights(self, objects: EntityStateEncoder, env_state: Tensor, frame: Tensor, memory: Tensor) -> Tensor:
         """(B, heads, E) how much each head reads each object, rows sum to 1."""
-        return self._read(objects, env_state, frame, memory, need_weights=True)[1]
+        return self._read(objects, env_state, frame, memory)[1]
 
-    def _read(self, objects, env_state, frame, memory, need_weights: bool) -> tuple[Tensor, Tensor | None]:
+    def _read(self, objects, env_state, frame, memory) -> tuple[Tensor, Tensor]:
         keys, values = objects.objects(env_state)  # (B, E, D) each
         query = self.from_memory(memory.flatten(1)) + self.from_frame(frame)  # (B, D)
-        attended, weights = attend_objects(self.attend, query, keys, values, self.key_dropout, need_weights)
+        attended, weights = self.attend(query, keys, values)  # (B, D), (B, heads, E)
         return self.out(attended), weights
 

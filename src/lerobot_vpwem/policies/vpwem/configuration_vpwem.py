@@ -137,6 +137,9 @@ class MemoryPolicyConfig(PreTrainedConfig):
     # every read of the objects). A head whose softmax has settled on the wrong object for some cue gets no
     # gradient towards the right one (nn/entity_state.py); hiding what it reads lets the loss move it. 0 = off.
     state_entity_key_dropout: float = 0.0
+    # LayerNorm on each entity-attention head's query and keys (QK-norm): bounds the logits, so no head's softmax
+    # settles on one object so hard that the loss stops moving it (nn/entity_state.py's ObjectAttention).
+    state_entity_qk_norm: bool = False
 
     # --- Contextual memory compressor -------------------------------------------------------------
     use_episodic_memory: bool = True  # False: the plain transformer DP with the same denoiser
@@ -310,9 +313,9 @@ class MemoryPolicyConfig(PreTrainedConfig):
             f"`state_entity_key_dropout` is a probability in [0, 1), got {self.state_entity_key_dropout}.",
         )
         _require(
-            self.state_entity_key_dropout == 0 or self.state_entities > 0,
-            "`state_entity_key_dropout` hides objects of `observation.environment_state` from the entity attention: "
-            "set `state_entities` / `state_entity_size`, or leave it at 0.",
+            (self.state_entity_key_dropout == 0 and not self.state_entity_qk_norm) or self.state_entities > 0,
+            "`state_entity_key_dropout` / `state_entity_qk_norm` act on the entity attention over the objects of "
+            "`observation.environment_state`: set `state_entities` / `state_entity_size`, or leave them off.",
         )
         _choice("state_entity_memory_query", self.state_entity_memory_query, ENTITY_MEMORY_QUERY_MODES)
         _require(

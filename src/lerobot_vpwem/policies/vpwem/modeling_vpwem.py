@@ -90,7 +90,8 @@ class VpwemModel(nn.Module):
         mode, dim = config.state_entity_memory_query, config.dim_model
         self.object_read = (
             MemoryQueriedObjectRead(
-                dim, config.n_memory_tokens, config.state_entity_heads, config.state_entity_key_dropout
+                dim, config.n_memory_tokens, config.state_entity_heads, config.state_entity_key_dropout,
+                config.state_entity_qk_norm,
             )
             if mode == "second_read"
             else None
@@ -777,7 +778,8 @@ def memory_card_section(config: VpwemConfig) -> str:
          f"{c.state_entities} x {c.state_entity_size}, slot embedding in the attention's "
          f"{'keys and values' if c.state_entity_slots == 'keys_values' else 'keys'}"
          f"{MEMORY_QUERY_CARD[c.state_entity_memory_query]}"
-         f"{f', key dropout {c.state_entity_key_dropout:g}' if c.state_entity_key_dropout else ''}" if c.state_entities else "no"),
+         f"{f', key dropout {c.state_entity_key_dropout:g}' if c.state_entity_key_dropout else ''}"
+         f"{', QK-norm' if c.state_entity_qk_norm else ''}" if c.state_entities else "no"),
         ("backpropagation through the last K memory pushes (`compressor_bptt_pushes`)", c.compressor_bptt_pushes or "off"),
         ("auxiliary losses", _auxiliary_losses(c)),
         ("training history", history),
