@@ -279,10 +279,10 @@ VPWEM_RECIPE_MEMORY_IN_QUERY_ONE_HEAD = Variant(
     (*VPWEM_RECIPE_MEMORY_IN_QUERY.flags, "--policy.state_entity_heads=1"),
     entity_state=True,
 )
-# Seed 1's selecting head reads cube 8 with weight ~1 when the cue is 0 or 4, so those colours pass it no gradient
-# towards their own cube; key dropout (`state_entity_key_dropout`) hides each cube from each head a quarter of the
-# time in training, so the softmax spreads over the rest and the loss can move it.
-# QK-norm (`state_entity_qk_norm`) bounds the attention logits instead, so no head settles that hard.
+# Seed 1's heads read the memory-free read's fixed cubes with weight ~1 when the cue is 0 or 4, so those colours
+# pass no gradient towards their own cube. Key dropout (`state_entity_key_dropout`: each cube hidden from each head
+# a quarter of the time in training) did not free them: 0.14 on seed 1. QK-norm (`state_entity_qk_norm`, bounded
+# logits) did on seed 1 (0.96) but scored 0.80 and 0.30 on seeds 2-3 (without: 0.94, 0.92): both stay off.
 VPWEM_RECIPE_MEMORY_IN_QUERY_KEY_DROPOUT, VPWEM_RECIPE_MEMORY_IN_QUERY_QK_NORM = (
     Variant(f"{VPWEM_RECIPE_MEMORY_IN_QUERY.name} + {what}", (*VPWEM_RECIPE_MEMORY_IN_QUERY.flags, flag), entity_state=True)
     for what, flag in (
