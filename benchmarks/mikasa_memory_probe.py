@@ -115,8 +115,9 @@ def attention_on_cued(weights: torch.Tensor, cued: torch.Tensor) -> dict:
     unread = [int(c) for c in cued.unique() if picked[cued == c].float().mean(0).max() < 0.5]
     picks = {}
     for colour in cued.unique():
-        usual = argmax[cued == colour].mode(0).values  # (heads,)
-        share = (argmax[cued == colour] == usual).float().mean(0)
+        chosen = argmax[cued == colour]  # (frames of this colour, heads)
+        usual = chosen.mode(0).values  # (heads,)
+        share = (chosen == usual).float().mean(0)
         picks[str(int(colour))] = [[int(cube), round(float(part), 3)] for cube, part in zip(usual, share, strict=True)]
     return {
         "head": best, "weight": float(on_cued[:, best].mean()), "argmax": float(picked[:, best].float().mean()),

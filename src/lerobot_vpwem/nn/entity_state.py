@@ -18,7 +18,10 @@ Key dropout (``key_dropout``, DropKey: Li et al., CVPR 2023) hides each object f
 in training, before the softmax. A head whose softmax has settled on one object passes almost no gradient to
 the others (d weight_j / d logit_j = w_j (1 - w_j)), so a selector that reads the wrong object for some cue never
 learns otherwise; with that object hidden, the weight spreads over the rest and the loss can pull the right
-one up, and heads that share the objects are rewarded over heads that split them.
+one up, and heads that share the objects are rewarded over heads that split them. QK-norm (``qk_norm``, see
+``ObjectAttention``) bounds the logits instead. Measured on MIKASA RememberColor9 with the memory in the query
+(docs/results/mikasa_rc5_rc9.md): key dropout 0.14 on the seed whose heads were stuck (0.62 without), QK-norm
+0.96 / 0.80 / 0.30 on three seeds (0.62 / 0.94 / 0.92 without); both are off by default.
 """
 
 from __future__ import annotations
@@ -171,4 +174,3 @@ class MemoryQueriedObjectRead(nn.Module):
         query = self.from_memory(memory.flatten(1)) + self.from_frame(frame)  # (B, D)
         attended, weights = self.attend(query, keys, values)  # (B, D), (B, heads, E)
         return self.out(attended), weights
-
