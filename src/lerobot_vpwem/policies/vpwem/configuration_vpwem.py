@@ -498,7 +498,9 @@ class MemoryPolicyConfig(PreTrainedConfig):
         if self.state_entities and self.env_state_feature is None:
             raise ValueError(
                 f"`state_entities={self.state_entities}` splits `observation.environment_state` into object records, "
-                f"and this dataset has none (its inputs: {sorted(self.input_features)}): set `--policy.state_entities=0`."
+                f"and this dataset has none (its inputs: {sorted(self.input_features)}): set `--policy.state_entities=0 "
+                "--policy.state_entity_size=0` (and leave `state_entity_memory_query`, `state_entity_key_dropout` and "
+                "`state_entity_qk_norm` at their defaults)."
             )
         if self.observation_reconstruction_weight is None:
             self.observation_reconstruction_weight = self.memory_recipe.reconstruction_weight if low_dim else 0.0
