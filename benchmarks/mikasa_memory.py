@@ -289,6 +289,19 @@ VPWEM_RECIPE_MEMORY_IN_QUERY_KEY_DROPOUT, VPWEM_RECIPE_MEMORY_IN_QUERY_QK_NORM =
         ("key dropout 0.25", "--policy.state_entity_key_dropout=0.25"), ("QK-norm", "--policy.state_entity_qk_norm=true")
     )
 )
+# A hypothesis for why the memory-free read settles on fixed cubes: with the slot in the keys only, every hidden
+# cube's value is the same record, so on the cue frame (one cube shown) the read can tell the colour only by how
+# much weight each head puts on the shown cube; heads become detectors of fixed colours, whose saturated softmax
+# the memory's query then has to overcome. With the slot in the values too, what the read returns can carry the
+# shown cube's identity instead.
+VPWEM_RECIPE_MEMORY_IN_QUERY_SLOT_VALUES = Variant(
+    f"{VPWEM_RECIPE_MEMORY_IN_QUERY.name} + slot in values too",
+    tuple(
+        "--policy.state_entity_slots=keys_values" if flag == "--policy.state_entity_slots=keys" else flag
+        for flag in VPWEM_RECIPE_MEMORY_IN_QUERY.flags
+    ),
+    entity_state=True,
+)
 # The same three changes on the headline row with the flat state MLP (any task): cheaper steps, and the upper
 # bound's flat MLP gained from them too (0.34 -> 0.46 on rc9_cue_visible).
 VPWEM_RECIPE_ONE_FRAME = Variant(
@@ -314,7 +327,7 @@ VARIANTS = {
                 MEMORY_OFF_ENTITIES_ONE_FRAME_DECAY, MEMORY_OFF_ENTITIES_NO_DECAY, MEMORY_OFF_ENTITIES_ONE_FRAME,
                 VPWEM_RECIPE_ENTITIES_ONE_FRAME, VPWEM_RECIPE_MEMORY_QUERY, VPWEM_RECIPE_MEMORY_IN_QUERY,
                 VPWEM_RECIPE_MEMORY_IN_QUERY_ONE_HEAD, VPWEM_RECIPE_MEMORY_IN_QUERY_KEY_DROPOUT,
-                VPWEM_RECIPE_MEMORY_IN_QUERY_QK_NORM,
+                VPWEM_RECIPE_MEMORY_IN_QUERY_QK_NORM, VPWEM_RECIPE_MEMORY_IN_QUERY_SLOT_VALUES,
             ]
             if task.state_entities
             else []
