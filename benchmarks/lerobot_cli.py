@@ -19,6 +19,7 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from tqdm import tqdm
@@ -33,15 +34,22 @@ _PROGRESS = re.compile(rb"\| *(\d+)/(\d+) \[")
 
 
 def run_logged(
-    command: list[str], log: Path, label: str | None = None, cwd: Path | None = None, append: bool = False
+    command: list[str],
+    log: Path,
+    label: str | None = None,
+    cwd: Path | None = None,
+    append: bool = False,
+    stop_when: Callable[[], bool] | None = None,
 ) -> float:
     """Run ``command`` (in ``cwd``) with its output in ``log`` (after what it holds, with ``append``); returns the
     wall-clock seconds. With ``label``, a progress line follows the last tqdm counter the command prints (its
-    steps or eval batches)."""
+    steps or eval batches). ``stop_when`` is asked (at most once a second, as the command prints) whether the
+    command has done enough: then it is terminated, and that counts as success."""
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
     log.parent.mkdir(parents=True, exist_ok=True)
     start = time.time()
     bar = tqdm(desc=label, disable=label is None, leave=False, dynamic_ncols=True)
+    stopped, last_asked = False, start
     with (
         log.open("ab" if append else "wb") as handle,
         subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, cwd=cwd) as process,
@@ -53,8 +61,13 @@ def run_logged(
                 bar.total = total
                 bar.n = done
                 bar.refresh()
+            if stop_when is not None and not stopped and time.time() - last_asked >= 1.0:
+                last_asked = time.time()
+                if stop_when():
+                    process.terminate()
+                    stopped = True
     bar.close()
-    if process.returncode != 0:
+    if process.returncode != 0 and not stopped:
         tail = "\n".join(log.read_text(errors="replace").splitlines()[-30:])
         raise SystemExit(f"command failed ({process.returncode}): {' '.join(command)}\n{tail}\n(full log: {log})")
     return time.time() - start
@@ -74,6 +87,7 @@ def lerobot_train(
     label: str | None = None,
     reuse_finished: bool = False,
     save_freq: int | None = None,
+    stop_at: int | None = None,
 ) -> tuple[Path, float]:
     """Train one policy on a local dataset with ``entry_point`` (``lerobot-train`` or ``lerobot-vpwem-train``,
     which takes the same flags). Returns (final pretrained_model dir, seconds); the log is ``out``.log.
@@ -85,7 +99,12 @@ def lerobot_train(
     checkpoint with LeRobot's ``--resume=true``, so a benchmark stopped mid-training (a session that ends)
     loses at most ``save_freq`` steps (default: ``steps``, one checkpoint at the end). The seconds returned
     are the training's own: each stopped segment counts up to its last checkpoint, the steps it redid after
-    that are not counted twice."""
+    that are not counted twice.
+
+    ``stop_at`` (a multiple of ``save_freq``, with ``reuse_finished``) stops the training once its checkpoint at
+    that step is written and returns that checkpoint: the schedule is still the ``steps`` one, so it is the
+    checkpoint the whole training passes through, and a later call without ``stop_at`` resumes from it (a
+    screen of early checkpoints costs the full runs nothing)."""
     checkpoint = out / "checkpoints" / "last" / "pretrained_model"
     done, started = out.with_suffix(".done.json"), out.with_suffix(".started.json")
     command = [
@@ -104,6 +123,15 @@ def lerobot_train(
         "--policy.push_to_hub=false",
         *policy_flags,
     ]
+    if stop_at is not None:
+        if not (reuse_finished and save_freq and 0 < stop_at < steps and stop_at % save_freq == 0):
+            raise ValueError(f"stop_at={stop_at} must be a multiple of save_freq ({save_freq}) below steps ({steps})")
+        if done.exists() and json.loads(done.read_text())["command"] == command:
+            raise SystemExit(
+                f"{out} holds this training finished, and its step-{stop_at} checkpoint is gone (only the final one "
+                "is kept): screen it in another output directory."
+            )
+        early = out / "checkpoints" / f"{stop_at:06d}" / "pretrained_model"
     if reuse_finished and done.exists() and checkpoint.is_dir():
         finished = json.loads(done.read_text())
         if finished["command"] == command:
@@ -115,12 +143,22 @@ def lerobot_train(
         shutil.rmtree(out, ignore_errors=True)
         progress, run = {"seconds": 0.0, "resumes": 0}, command
     else:
-        step = json.loads((out / "checkpoints" / "last" / "training_state" / "training_step.json").read_text())["step"]
+        step = _last_step(out)
+        if stop_at is not None and step >= stop_at:
+            if not early.is_dir():
+                raise SystemExit(f"{out} stopped at step {step}, past {stop_at}, and kept no step-{stop_at} checkpoint.")
+            print(f"[train] the stopped training in {out} is at step {step}: its step-{stop_at} checkpoint is there")
+            return early, progress["seconds"]
         print(f"[train] resuming the stopped training in {out} at step {step} of {steps}")
         run = [str(BIN / entry_point), f"--config_path={checkpoint / 'train_config.json'}", "--resume=true"]
     started.parent.mkdir(parents=True, exist_ok=True)
     started.write_text(json.dumps({"command": command, **progress, "segment_start": time.time()}, indent=1))
-    seconds = progress["seconds"] + run_logged(run, out.with_suffix(".log"), label, append=progress["resumes"] > 0)
+    stop_when = (lambda: _last_step(out) >= stop_at) if stop_at is not None else None
+    seconds = progress["seconds"] + run_logged(
+        run, out.with_suffix(".log"), label, append=progress["resumes"] > 0, stop_when=stop_when
+    )
+    if stop_at is not None:  # started.json stays: the next call resumes from here
+        return early, seconds
     done.write_text(json.dumps({"command": command, "seconds": seconds, "resumes": progress["resumes"]}, indent=1))
     started.unlink()
     final = (out / "checkpoints" / "last").resolve()
@@ -128,6 +166,13 @@ def lerobot_train(
         if kept.is_dir() and not kept.is_symlink() and kept.resolve() != final:
             shutil.rmtree(kept)
     return checkpoint, seconds
+
+
+def _last_step(out: Path) -> int:
+    """The step of the training's last complete checkpoint in ``out`` (0: none yet). LeRobot points
+    ``checkpoints/last`` at a checkpoint once it is written whole."""
+    state = out / "checkpoints" / "last" / "training_state" / "training_step.json"
+    return json.loads(state.read_text())["step"] if state.exists() else 0
 
 
 def _stopped_training(started: Path, command: list[str], out: Path) -> dict | None:

@@ -33,6 +33,7 @@ success.png (per task) and delay.png (success vs delay). Reruns skip finished ru
 
 from __future__ import annotations
 
+import json
 import textwrap
 from dataclasses import replace
 from pathlib import Path
@@ -364,6 +365,46 @@ def delay_plot(summary: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def choice_frames(task: Task) -> tuple[int, ...]:
+    """Episode frames at which every episode of ``task`` shows the cubes, so the cue can only come from memory:
+    from the step the cubes appear (``gap<N>``: 5 + N, 20 steps before the end; the stock 25-step tasks: by
+    step 10) to the last."""
+    if task.env.get("task", "").endswith("-Long-VLA-v0") or task.env.get("obs_type", "state") != "state":
+        raise SystemExit(f"task {task.name!r} has no memory-probe screen (state-mode 25-step and gap tasks only)")
+    if "empty_steps" in task.env:
+        appear = task.env["cue_steps"] + task.env["empty_steps"]
+        last = appear + 19
+    else:
+        appear, last = 10, 24
+    return appear, appear + 4, appear + 10, last
+
+
+def screen_summary(rows: list[dict], frames: tuple[int, ...]) -> dict:
+    """What an early checkpoint's probe rows (``mikasa_memory_probe.probe``) say at the choice ``frames``: how
+    well the episodic memory holds the cue (its worst frame), and, with the memory in the cube query, that
+    read's best head's mean weight on the cued cube and the cued colours no head picks at some frame."""
+    at = [r for r in rows if r["frame"] in frames]
+    reads = [r for r in at if r["what"] == "the memory-queried read"]
+    return {
+        "memory accuracy (worst frame)": min(r["accuracy"] for r in at if r["what"] == "memory"),
+        "memory-queried read on the cued cube": sum(r["weight"] for r in reads) / len(reads) if reads else None,
+        "unread colours": sorted({c for r in reads for c in r["unread_colours"]}) if reads else None,
+    }
+
+
+def screen_probe(checkpoint: Path, task: Task, dataset: Path) -> dict:
+    """``--stop-at``'s measurement: the memory probe on the training demos at the task's choice frames."""
+    import mikasa_memory_probe
+
+    frames = choice_frames(task)
+    out = checkpoint.parents[2] / f"screen_probe_{checkpoint.parent.name}"  # beside the run's train/ and eval/
+    argv = ["--policy-path", str(checkpoint), "--dataset", str(dataset), "--frames", ",".join(map(str, frames)),
+            "--episodes", "150", "--replay", "0", "--out", str(out)]
+    mikasa_memory_probe.main(argv)
+    rows = json.loads((out / "probe.json").read_text())["rows"]
+    return {**screen_summary(rows, frames), "probe": str(out / "probe.json")}
+
+
 BENCHMARK = runner.Benchmark(
     title="MIKASA-Robo RememberColor: DP-VPWEM vs memory-off DP",
     description=__doc__,
@@ -374,6 +415,7 @@ BENCHMARK = runner.Benchmark(
     base_flags=BASE_FLAGS,
     chance=1 / 3,
     trainer="lerobot-vpwem-train",
+    screen=screen_probe,
 )
 
 

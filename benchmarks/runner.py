@@ -141,6 +141,13 @@ def parse_args(
         help="checkpoint every this many training steps: a rerun resumes a stopped training from its last one",
     )
     parser.add_argument(
+        "--stop-at",
+        type=int,
+        default=None,
+        help="screen: train each selected run only to its checkpoint at this step (of the full --steps schedule; a "
+        "later run without it resumes from there), measure it with the benchmark's screen, evaluate nothing",
+    )
+    parser.add_argument(
         "--report-only",
         action="store_true",
         help="write the report of the recorded runs among the selected ones; collect and train nothing",
@@ -183,19 +190,7 @@ def run(
     if args.report_only and not results_file.path.exists():
         raise SystemExit(f"{results_file.path} does not exist: no recorded run to report (drop --report-only to run them)")
     out.mkdir(parents=True, exist_ok=True)
-    selected = [replace(tasks[name], env={**tasks[name].env, **budget.env}) for name in args.tasks.split(",")]
-    wanted = set(args.variants.split(",")) if args.variants else None
-    known = {variant.name for task in selected for variant in variants[task.name]}
-    if wanted is not None and wanted - known:
-        raise SystemExit(f"unknown variant(s) {sorted(wanted - known)} for these tasks; choose from {sorted(known)}")
-    # Seed-major: an interrupted benchmark has every variant at the seeds it finished, so they compare.
-    plan = [
-        (task, variant, seed)
-        for seed in budget.seeds
-        for task in selected
-        for variant in variants[task.name]
-        if wanted is None or variant.name in wanted
-    ]
+    plan = _plan(args, tasks, variants)
     start = time.time()
     for task, variant, seed in tqdm(plan, desc=title, unit="run"):
         label = f"{variant.name} seed {seed}"
@@ -210,22 +205,8 @@ def run(
             continue
         with results_file.update() as results:  # a side-by-side runner waits instead of collecting the same data
             dataset = _dataset(task, budget, out, results)
-        run_dir = out / task.name / f"{variant.slug}_seed{seed}_steps{budget.steps}"  # --steps runs do not clash
-        train_s = 0.0
-        if variant.stage1_flags is not None:
-            stage1_flags = [*base_flags, *task.policy_flags, *variant.stage1_flags, *budget.flags]
-            stage1, train_s = lerobot_train(
-                dataset, run_dir / "stage1", budget.steps, budget.batch_size, seed, stage1_flags,
-                policy_type=variant.policy_type, entry_point=args.trainer, device=args.device,
-                label=f"train stage 1 {label}", reuse_finished=True, save_freq=args.save_freq,
-            )
-            flags.append(f"--policy.frozen_encoder_path={stage1}")
-        checkpoint, seconds = lerobot_train(
-            dataset, run_dir / "train", budget.steps, budget.batch_size, seed, flags, policy_type=variant.policy_type,
-            entry_point=args.trainer, device=args.device, label=f"train {label}", reuse_finished=True,
-            save_freq=args.save_freq,
-        )
-        train_s += seconds
+        run_dir = _run_dir(out, task, variant, seed, budget)
+        checkpoint, train_s = _train(args, dataset, run_dir, variant, seed, flags, base_flags, task, label)
         evaluation = lerobot_eval(
             checkpoint, run_dir / "eval", task.env_flags(), budget.eval_episodes, device=args.device,
             label=f"eval {label}",
@@ -267,6 +248,102 @@ def run(
     with results_file.update() as results:
         results["setup"] = {**setup, "wall_s_last_invocation": round(time.time() - start, 1)}
     return results
+
+
+def _plan(args, tasks: dict[str, Task], variants: dict[str, list[Variant]]) -> list[tuple[Task, Variant, int]]:
+    """The selected (task, variant, seed) runs, seed-major: an interrupted benchmark has every variant at the
+    seeds it finished, so they compare."""
+    selected = [replace(tasks[name], env={**tasks[name].env, **args.budget_spec.env}) for name in args.tasks.split(",")]
+    wanted = set(args.variants.split(",")) if args.variants else None
+    known = {variant.name for task in selected for variant in variants[task.name]}
+    if wanted is not None and wanted - known:
+        raise SystemExit(f"unknown variant(s) {sorted(wanted - known)} for these tasks; choose from {sorted(known)}")
+    return [
+        (task, variant, seed)
+        for seed in args.budget_spec.seeds
+        for task in selected
+        for variant in variants[task.name]
+        if wanted is None or variant.name in wanted
+    ]
+
+
+def _run_dir(out: Path, task: Task, variant: Variant, seed: int, budget: Budget) -> Path:
+    return out / task.name / f"{variant.slug}_seed{seed}_steps{budget.steps}"  # --steps runs do not clash
+
+
+def _train(args, dataset, run_dir, variant, seed, flags, base_flags, task, label, stop_at=None) -> tuple[Path, float]:
+    """Train one run (its stage 1 first, for a two-stage variant, to the end, whose checkpoint joins ``flags``);
+    returns (checkpoint, seconds)."""
+    budget: Budget = args.budget_spec
+    train_s = 0.0
+    if variant.stage1_flags is not None:
+        stage1_flags = [*base_flags, *task.policy_flags, *variant.stage1_flags, *budget.flags]
+        stage1, train_s = lerobot_train(
+            dataset, run_dir / "stage1", budget.steps, budget.batch_size, seed, stage1_flags,
+            policy_type=variant.policy_type, entry_point=args.trainer, device=args.device,
+            label=f"train stage 1 {label}", reuse_finished=True, save_freq=args.save_freq,
+        )
+        flags.append(f"--policy.frozen_encoder_path={stage1}")
+    checkpoint, seconds = lerobot_train(
+        dataset, run_dir / "train", budget.steps, budget.batch_size, seed, flags, policy_type=variant.policy_type,
+        entry_point=args.trainer, device=args.device, label=f"train {label}", reuse_finished=True,
+        save_freq=args.save_freq, stop_at=stop_at,
+    )
+    return checkpoint, train_s + seconds
+
+
+def screen(args, benchmark: Benchmark) -> list[dict]:
+    """``--stop-at``: train each selected run to that step of its schedule (in the run directory the full run
+    uses, so that run later resumes from there) and measure the checkpoint with ``benchmark.screen``. Cheap
+    early evidence on many seeds, not a result: nothing is evaluated or added to results.json. Writes
+    ``<out>/screen_step<N>.json`` (every screened run so far, this command's added) and ``.md``."""
+    if benchmark.screen is None:
+        raise SystemExit(f"{benchmark.title!r} has no screen for --stop-at")
+    budget: Budget = args.budget_spec
+    path = args.out / f"screen_step{args.stop_at}.json"
+    screened = {run_key(r): r for r in (json.loads(path.read_text()) if path.exists() else [])}
+    results_file = ResultsFile(args.out)
+    for task, variant, seed in _plan(args, benchmark.tasks, benchmark.variants):
+        label = f"{variant.name} seed {seed}"
+        if results_file.find_run((task.name, variant.name, seed, budget.steps)) is not None:
+            print(f"[screen] {label} is trained and recorded in {results_file.path}: its step-{args.stop_at} "
+                  "checkpoint is gone; screen it in another --out")
+            continue
+        with results_file.update() as results:
+            dataset = _dataset(task, budget, args.out, results)
+        flags = [*variant.all_flags(benchmark.base_flags, task), *budget.flags]
+        run_dir = _run_dir(args.out, task, variant, seed, budget)
+        checkpoint, seconds = _train(
+            args, dataset, run_dir, variant, seed, flags, benchmark.base_flags, task, label, stop_at=args.stop_at
+        )
+        record = {"task": task.name, "variant": variant.name, "seed": seed, "steps": budget.steps,
+                  "stop_at": args.stop_at, "train_s": round(seconds, 1), **benchmark.screen(checkpoint, task, dataset)}
+        screened[run_key(record)] = record
+        path.write_text(json.dumps(list(screened.values()), indent=2))
+    rows = list(screened.values())
+    text = f"`{command_line(sys.argv)}` ({machine()}):\n\n" + screen_table(rows)
+    path.with_suffix(".md").write_text(f"# {benchmark.title}: screen at step {args.stop_at}\n\n{text}")
+    print(text)
+    return rows
+
+
+def screen_table(rows: list[dict]) -> str:
+    """A Markdown table of screened runs: their identity, then every measured field (as the screen names it)."""
+    fixed = ("task", "variant", "seed", "steps", "stop_at")
+    measured = list(dict.fromkeys(k for r in rows for k in r if k not in fixed))
+    lines = ["| task | policy | seed | step | " + " | ".join(measured) + " |", "|---" * (4 + len(measured)) + "|"]
+    for r in rows:
+        cells = [_cell(r.get(k)) for k in measured]
+        lines.append(f"| {r['task']} | {r['variant']} | {r['seed']} | {r['stop_at']} of {r['steps']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _cell(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.3f}"
+    if isinstance(value, list):
+        return ", ".join(map(str, value)) or "none"
+    return "-" if value is None else str(value)
 
 
 def run_key(run: dict) -> tuple[str, str, int, int]:
@@ -503,6 +580,8 @@ class Benchmark:
     base_flags: tuple[str, ...]
     chance: float | None = None  # of every task whose own ``Task.chance`` is None
     after_eval: Callable[[Path, Task], dict] | None = None  # see run()
+    # ``--stop-at``: (early checkpoint, task, dataset) -> the measurements that screen reports (see screen()).
+    screen: Callable[[Path, Task, Path], dict] | None = None
     trainer: str = "lerobot-train"  # default of --trainer
     default_tasks: tuple[str, ...] | None = None  # default of --tasks (None: every task)
 
@@ -517,6 +596,9 @@ def main(benchmark: Benchmark) -> tuple[argparse.Namespace, list[dict]]:
         benchmark.description, benchmark.budgets, benchmark.tasks, benchmark.default_out, benchmark.trainer,
         benchmark.default_tasks,
     )
+    if args.stop_at is not None:
+        screen(args, benchmark)
+        return args, []
     results = run(
         args, benchmark.tasks, benchmark.variants, benchmark.base_flags, benchmark.title, benchmark.after_eval
     )

@@ -138,7 +138,7 @@ def test_every_seed_sweep_hypothesis_parses_into_a_valid_policy_config_on_each_t
 def test_a_finished_training_is_reused_only_for_the_same_command_with_its_checkpoint(tmp_path, monkeypatch):
     trained = []
 
-    def fake_run_logged(command, log, label=None, cwd=None, append=False):
+    def fake_run_logged(command, log, label=None, cwd=None, append=False, stop_when=None):
         assert not (tmp_path / "train").exists()  # a training starts from an empty output dir
         (tmp_path / "train" / "checkpoints" / "last" / "pretrained_model").mkdir(parents=True)
         trained.append(command)
@@ -172,13 +172,13 @@ def test_a_training_stopped_midway_resumes_from_its_last_checkpoint_and_counts_i
         last.unlink(missing_ok=True)
         last.symlink_to(state.parent.name)
 
-    def stopped(command, log, label=None, cwd=None, append=False):  # saved step 4, then the session ended
+    def stopped(command, log, label=None, cwd=None, append=False, stop_when=None):  # saved step 4, then the session ended
         calls.append((command, append))
         started = json.loads(out.with_suffix(".started.json").read_text())
         checkpoint_at(4, started["segment_start"] + 30.0)
         raise KeyboardInterrupt
 
-    def finishes(command, log, label=None, cwd=None, append=False):
+    def finishes(command, log, label=None, cwd=None, append=False, stop_when=None):
         calls.append((command, append))
         checkpoint_at(10, time.time())
         return 20.0
@@ -202,6 +202,90 @@ def test_a_training_stopped_midway_resumes_from_its_last_checkpoint_and_counts_i
     (out.with_suffix(".done.json")).unlink()
     out.with_suffix(".started.json").write_text(json.dumps({"command": ["another"], "seconds": 5.0, "resumes": 0, "segment_start": 0.0}))
     assert train(finishes)[1] == 20.0 and "--resume=true" not in calls[2][0]  # another command starts over
+
+
+def test_run_logged_terminates_a_command_once_stop_when_says_so_and_counts_it_a_success(tmp_path):
+    marker = tmp_path / "enough"
+    # Prints a counter every 0.1 s and writes the marker at 3; it would run for a minute.
+    script = (
+        "import sys, time, pathlib\n"
+        "for i in range(600):\n"
+        "    print(f'| {i}/600 [', flush=True)\n"
+        f"    if i == 3: pathlib.Path({str(marker)!r}).write_text('x')\n"
+        "    time.sleep(0.1)\n"
+    )
+    seconds = lerobot_cli.run_logged([sys.executable, "-c", script], tmp_path / "log", stop_when=marker.exists)
+    assert seconds < 30 and "| 3/600 [" in (tmp_path / "log").read_text()
+    with pytest.raises(SystemExit, match="command failed"):  # a command that fails by itself still fails
+        lerobot_cli.run_logged([sys.executable, "-c", "raise SystemExit(3)"], tmp_path / "log2", stop_when=lambda: False)
+
+
+def test_a_training_stopped_at_an_early_checkpoint_returns_it_and_resumes_from_it_later(tmp_path, monkeypatch):
+    out, calls = tmp_path / "run" / "train", []
+
+    def checkpoint_at(step: int) -> None:
+        state = out / "checkpoints" / f"{step:06d}" / "training_state"
+        state.mkdir(parents=True)
+        (state / "training_step.json").write_text(json.dumps({"step": step}))
+        (state.parent / "pretrained_model").mkdir()
+        last = out / "checkpoints" / "last"
+        last.unlink(missing_ok=True)
+        last.symlink_to(state.parent.name)
+
+    def trains_until_stopped(command, log, label=None, cwd=None, append=False, stop_when=None):
+        calls.append(command)
+        for step in (4, 8):
+            if stop_when is not None and stop_when():
+                return 10.0
+            checkpoint_at(step)
+        raise AssertionError("not stopped at step 4")
+
+    def finishes(command, log, label=None, cwd=None, append=False, stop_when=None):
+        calls.append(command)
+        assert stop_when is None
+        for step in (8, 12):
+            checkpoint_at(step)
+        return 20.0
+
+    def train(fake, stop_at=None):
+        monkeypatch.setattr(lerobot_cli, "run_logged", fake)
+        return lerobot_cli.lerobot_train(
+            tmp_path / "data", out, 12, 4, 1, [], reuse_finished=True, save_freq=4, stop_at=stop_at
+        )
+
+    with pytest.raises(ValueError, match="multiple of save_freq"):
+        train(trains_until_stopped, stop_at=6)
+    checkpoint, seconds = train(trains_until_stopped, stop_at=4)
+    assert checkpoint == out / "checkpoints" / "000004" / "pretrained_model" and seconds == 10.0
+    assert out.with_suffix(".started.json").exists() and not out.with_suffix(".done.json").exists()
+    assert train(trains_until_stopped, stop_at=4)[0] == checkpoint and len(calls) == 1  # there already: no training
+    final, _ = train(finishes)  # the full run resumes from the early checkpoint
+    assert "--resume=true" in calls[1] and final == out / "checkpoints" / "last" / "pretrained_model"
+    with pytest.raises(SystemExit, match="screen it in another output directory"):  # pruned once finished
+        train(trains_until_stopped, stop_at=4)
+
+
+def test_mikasa_screen_reads_the_probe_at_the_frames_where_every_episode_shows_the_cubes():
+    assert mikasa_memory.choice_frames(mikasa_memory.TASKS["rc9"]) == (10, 14, 20, 24)  # 25-step episodes
+    assert mikasa_memory.choice_frames(mikasa_memory.TASKS["gap30"]) == (35, 39, 45, 54)  # 55 steps, cubes at 35
+    with pytest.raises(SystemExit, match="no memory-probe screen"):
+        mikasa_memory.choice_frames(mikasa_memory.TASKS["long"])
+    read = {"what": "the memory-queried read", "head": 0, "argmax": 0.5, "peak": 0.5, "picks": {}}
+    rows = [
+        {"frame": 2, "what": "memory", "accuracy": 0.1},  # the cue phase: not a choice frame
+        {"frame": 10, "what": "memory", "accuracy": 1.0},
+        {"frame": 14, "what": "memory", "accuracy": 0.8},
+        {"frame": 10, **read, "weight": 0.6, "unread_colours": [4]},
+        {"frame": 14, **read, "weight": 0.4, "unread_colours": [0, 4]},
+        {"frame": 10, "what": "the encoder's read (no memory)", "weight": 0.1, "unread_colours": [1]},
+    ]
+    assert mikasa_memory.screen_summary(rows, (10, 14)) == {
+        "memory accuracy (worst frame)": 0.8,
+        "memory-queried read on the cued cube": pytest.approx(0.5),
+        "unread colours": [0, 4],
+    }
+    without_query = mikasa_memory.screen_summary(rows[:3], (10, 14))
+    assert without_query["memory-queried read on the cued cube"] is None and without_query["unread colours"] is None
 
 
 def test_a_resumed_run_trained_on_other_demos_is_reported_not_retrained(tmp_path, capsys):
@@ -344,6 +428,27 @@ def test_mikasa_benchmark_runs_end_to_end_and_resumes(tmp_path):
     # A rerun finds every run done: nothing is retrained.
     _benchmark("mikasa_memory.py", tmp_path, *variants)
     assert json.loads((tmp_path / "results.json").read_text())["runs"] == runs
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(mikasa_skip_reason() is not None, reason=str(mikasa_skip_reason()))
+def test_mikasa_screen_stops_a_run_at_its_early_checkpoint_probes_it_and_the_full_run_resumes_from_it(tmp_path):
+    row = mikasa_memory.VPWEM_RECIPE_MEMORY_IN_QUERY.name  # the entity read queried by the memory: every column
+    command = [sys.executable, str(REPO / "benchmarks" / "mikasa_memory.py"), "--budget", "smoke", "--out", str(tmp_path),
+               "--tasks", "stock", "--variants", row, "--save-freq", "2", "--episodes", "12"]  # 2+ demos per colour
+    screened = subprocess.run([*command, "--stop-at", "2"], capture_output=True, text=True, timeout=900)
+    assert screened.returncode == 0, screened.stdout[-3000:] + screened.stderr[-5000:]
+    (record,) = json.loads((tmp_path / "screen_step2.json").read_text())
+    assert (record["variant"], record["seed"], record["stop_at"], record["steps"]) == (row, 1, 2, 4)
+    assert 0.0 <= record["memory accuracy (worst frame)"] <= 1.0
+    assert 0.0 <= record["memory-queried read on the cued cube"] <= 1.0 and isinstance(record["unread colours"], list)
+    assert row in (tmp_path / "screen_step2.md").read_text()
+    assert json.loads((tmp_path / "results.json").read_text())["runs"] == []  # a screen is not a result
+    full = subprocess.run(command, capture_output=True, text=True, timeout=900)
+    assert full.returncode == 0, full.stdout[-3000:] + full.stderr[-5000:]
+    assert "resuming the stopped training" in full.stdout
+    (run,) = json.loads((tmp_path / "results.json").read_text())["runs"]
+    assert run["variant"] == row and run["steps"] == 4
 
 
 @pytest.mark.slow
