@@ -296,12 +296,12 @@ def screen(args, benchmark: Benchmark) -> list[dict]:
     """``--stop-at``: train each selected run to that step of its schedule (in the run directory the full run
     uses, so that run later resumes from there) and measure the checkpoint with ``benchmark.screen``. Cheap
     early evidence on many seeds, not a result: nothing is evaluated or added to results.json. Writes
-    ``<out>/screen_step<N>.json`` (every screened run so far, this command's added) and ``.md``."""
+    ``<out>/screen_step<N>.json`` (every screened run so far, this command's added; side-by-side screens on one
+    ``--out`` update it under a lock, as results.json) and ``.md``."""
     if benchmark.screen is None:
         raise SystemExit(f"{benchmark.title!r} has no screen for --stop-at")
     budget: Budget = args.budget_spec
     path = args.out / f"screen_step{args.stop_at}.json"
-    screened = {run_key(r): r for r in (json.loads(path.read_text()) if path.exists() else [])}
     results_file = ResultsFile(args.out)
     for task, variant, seed in _plan(args, benchmark.tasks, benchmark.variants):
         label = f"{variant.name} seed {seed}"
@@ -318,9 +318,11 @@ def screen(args, benchmark: Benchmark) -> list[dict]:
         )
         record = {"task": task.name, "variant": variant.name, "seed": seed, "steps": budget.steps,
                   "stop_at": args.stop_at, "train_s": round(seconds, 1), **benchmark.screen(checkpoint, task, dataset)}
-        screened[run_key(record)] = record
-        path.write_text(json.dumps(list(screened.values()), indent=2))
-    rows = list(screened.values())
+        with exclusive_lock(args.out / ".screen.lock"):
+            screened = {run_key(r): r for r in (json.loads(path.read_text()) if path.exists() else [])}
+            screened[run_key(record)] = record
+            path.write_text(json.dumps(list(screened.values()), indent=2))
+    rows = json.loads(path.read_text()) if path.exists() else []
     text = f"`{command_line(sys.argv)}` ({machine()}):\n\n" + screen_table(rows)
     path.with_suffix(".md").write_text(f"# {benchmark.title}: screen at step {args.stop_at}\n\n{text}")
     print(text)
