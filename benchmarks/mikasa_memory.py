@@ -303,6 +303,13 @@ VPWEM_RECIPE_MEMORY_IN_QUERY_SLOT_VALUES = Variant(
     ),
     entity_state=True,
 )
+# As many heads as cubes: on `stock` four heads' fixed cubes cover all three and the memory picks among their
+# reads at the denoiser (0.89 without the memory in the query); on rc9 four heads cannot cover nine cubes.
+VPWEM_RECIPE_MEMORY_IN_QUERY_16_HEADS = Variant(
+    f"{VPWEM_RECIPE_MEMORY_IN_QUERY.name} + 16 heads",
+    (*VPWEM_RECIPE_MEMORY_IN_QUERY.flags, "--policy.state_entity_heads=16"),
+    entity_state=True,
+)
 # The same three changes on the headline row with the flat state MLP (any task): cheaper steps, and the upper
 # bound's flat MLP gained from them too (0.34 -> 0.46 on rc9_cue_visible).
 VPWEM_RECIPE_ONE_FRAME = Variant(
@@ -329,6 +336,7 @@ VARIANTS = {
                 VPWEM_RECIPE_ENTITIES_ONE_FRAME, VPWEM_RECIPE_MEMORY_QUERY, VPWEM_RECIPE_MEMORY_IN_QUERY,
                 VPWEM_RECIPE_MEMORY_IN_QUERY_ONE_HEAD, VPWEM_RECIPE_MEMORY_IN_QUERY_KEY_DROPOUT,
                 VPWEM_RECIPE_MEMORY_IN_QUERY_QK_NORM, VPWEM_RECIPE_MEMORY_IN_QUERY_SLOT_VALUES,
+                VPWEM_RECIPE_MEMORY_IN_QUERY_16_HEADS,
             ]
             if task.state_entities
             else []
