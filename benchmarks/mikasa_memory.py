@@ -294,7 +294,8 @@ VPWEM_RECIPE_MEMORY_IN_QUERY_KEY_DROPOUT, VPWEM_RECIPE_MEMORY_IN_QUERY_QK_NORM =
 # cube's value is the same record, so on the cue frame (one cube shown) the read can tell the colour only by how
 # much weight each head puts on the shown cube; heads become detectors of fixed colours, whose saturated softmax
 # the memory's query then has to overcome. With the slot in the values too, what the read returns can carry the
-# shown cube's identity instead.
+# shown cube's identity instead. Measured: 0.20 on seed 1 (the read never selected, the memory held the cue less
+# well).
 VPWEM_RECIPE_MEMORY_IN_QUERY_SLOT_VALUES = Variant(
     f"{VPWEM_RECIPE_MEMORY_IN_QUERY.name} + slot in values too",
     tuple(
