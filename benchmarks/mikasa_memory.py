@@ -305,7 +305,9 @@ VPWEM_RECIPE_MEMORY_IN_QUERY_SLOT_VALUES = Variant(
     entity_state=True,
 )
 # As many heads as cubes: on `stock` four heads' fixed cubes cover all three and the memory picks among their
-# reads at the denoiser (0.89 without the memory in the query); on rc9 four heads cannot cover nine cubes.
+# reads at the denoiser (0.89 without the memory in the query); on rc9 four heads cannot cover nine cubes. Screened
+# at step 3000 (`--stop-at 3000`, seeds 1-3): no colour left to no head on seeds 1-2, one on seed 3 (four heads:
+# six, three, one).
 VPWEM_RECIPE_MEMORY_IN_QUERY_16_HEADS = Variant(
     f"{VPWEM_RECIPE_MEMORY_IN_QUERY.name} + 16 heads",
     (*VPWEM_RECIPE_MEMORY_IN_QUERY.flags, "--policy.state_entity_heads=16"),
