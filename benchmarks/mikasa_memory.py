@@ -102,10 +102,14 @@ def _mikasa_task(
     return Task(name, "mikasa", env, flags, state_entities=(n_colours, len(CUBE_FEATURES)), **fields)
 
 
+GAP_REACH_STEPS = 20  # a gap<N> episode's steps from the cubes' appearance to its end
+
+
 def _gap_task(gap: int, cue_visible: bool = False) -> Task:
     # cue 5 = subsample ratio: every strided phase holds exactly one cue frame, so strided loading works.
     return _mikasa_task(
-        f"gap{gap}", {"cue_steps": 5, "empty_steps": gap}, history_flags(5 + gap + 20, sampling="strided"), cue_visible
+        f"gap{gap}", {"cue_steps": 5, "empty_steps": gap},
+        history_flags(5 + gap + GAP_REACH_STEPS, sampling="strided"), cue_visible,
     )
 
 
@@ -378,13 +382,13 @@ def delay_plot(summary: list[dict], path: Path) -> None:
 
 def choice_frames(task: Task) -> tuple[int, ...]:
     """Episode frames at which every episode of ``task`` shows the cubes, so the cue can only come from memory:
-    from the step the cubes appear (``gap<N>``: 5 + N, 20 steps before the end; the stock 25-step tasks: by
-    step 10) to the last."""
+    from the step the cubes appear (``gap<N>``: 5 + N, ``GAP_REACH_STEPS`` before the end; the stock 25-step
+    tasks: by step 10) to the last."""
     if task.env.get("task", "").endswith("-Long-VLA-v0") or task.env.get("obs_type", "state") != "state":
         raise SystemExit(f"task {task.name!r} has no memory-probe screen (state-mode 25-step and gap tasks only)")
     if "empty_steps" in task.env:
         appear = task.env["cue_steps"] + task.env["empty_steps"]
-        last = appear + 19
+        last = appear + GAP_REACH_STEPS - 1
     else:
         appear, last = 10, 24
     return appear, appear + 4, appear + 10, last
